@@ -20,8 +20,10 @@ Stacked contributions: where an array is accepted instead of a ``{sensor: (7,)}`
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
+import warnings
 from collections.abc import Mapping
 from typing import Any
 
@@ -51,6 +53,10 @@ H_MEAS: np.ndarray = np.eye(N_JOINTS)[[j for s in SENSORS for j in range(SENSOR_
 #: S (15, 21): z̄ = S @ C.ravel()
 _SELECT: np.ndarray = np.eye(len(SENSORS) * N_JOINTS)[MEAS_INDEX]
 _ONES_21: np.ndarray = np.ones(len(SENSORS) * N_JOINTS)
+_S0, _S1, _S2 = SENSORS  # the three sensors, in the row order of stacked contributions
+# the finiteness row of HyperGainEstimator's W8 meets exact zeros of the other rows: inf * 0 is NaN by
+# design there (the step is then refused), not a numerical accident worth a warning per sample
+warnings.filterwarnings("ignore", "invalid value encountered in dot", RuntimeWarning, module=__name__)
 
 
 # ----------------------------------------------------------------------------------------- helpers
@@ -111,7 +117,11 @@ class HyperGainEstimator:
     """
 
     def __init__(self, alpha: Any):
-        self._W = np.zeros((N_JOINTS, len(SENSORS) * N_JOINTS))  # Γ̂ = W @ C.ravel()
+        # [Γ̂; Σ C] = W8 @ C.ravel(): rows 0..6 are eq. 4, row 7 sums every input (a single non-finite
+        # contribution makes it inf or NaN: the finiteness check of Estimator.step, in the same product)
+        self._W8 = np.zeros((N_JOINTS + 1, len(SENSORS) * N_JOINTS))
+        self._W8[N_JOINTS] = 1.0
+        self._W = self._W8[:N_JOINTS]  # Γ̂ = W @ C.ravel() (a view)
         self._alpha = np.zeros((N_JOINTS, len(SENSORS)))
         self._c = np.zeros((len(SENSORS), N_JOINTS))
         self.set_alpha(alpha)
@@ -137,7 +147,7 @@ class HyperGainEstimator:
     def step(self, contrib: Mapping[str, np.ndarray] | np.ndarray) -> np.ndarray:
         """Γ̂ (7,) in N·m (a new array) from ``{sensor: Γ̂_s (7,)}`` or stacked (3, 7) contributions."""
         c = np.ascontiguousarray(_stacked(contrib, self._c), dtype=np.float64)
-        return np.dot(self._W, c.ravel())
+        return self._W8.dot(c.ravel())[:N_JOINTS]  # the product Estimator.step computes (same bits)
 
 
 # ----------------------------------------------------------------------------------------- scheme B
@@ -409,20 +419,24 @@ def comfort_level(gamma: Any, tau_max_pos: Any, tau_max_neg: Any) -> np.ndarray:
 
 
 class _Comfort:
-    """comfort_level with precomputed reciprocals (the per-cycle form)."""
+    """comfort_level with precomputed reciprocals (the per-cycle form), in three numpy calls:
+    ``[-τ/τ_pos, τ/τ_neg] = τ @ A`` with A (7, 14) = [diag(-1/τ_pos) | diag(1/τ_neg)] (each output is
+    one product plus exact zeros: the same bits as the elementwise products), then
+    cl = 1 + min(-τ/τ_pos, τ/τ_neg) = 1 - max(τ/τ_pos, -τ/τ_neg)."""
 
     def __init__(self, tau_max_pos: Any, tau_max_neg: Any):
         pos = _vector("comfort.tau_max_pos", tau_max_pos, N_JOINTS, positive=True)
         neg = _vector("comfort.tau_max_neg", tau_max_neg, N_JOINTS, positive=True)
         self._ip, self._ineg = 1.0 / pos, -1.0 / neg
-        self._t = np.zeros(N_JOINTS)
+        self._A = np.hstack((np.diag(-self._ip), np.diag(-self._ineg)))  # (7, 14)
+        self._t = np.zeros(2 * N_JOINTS)  # [-τ/τ_pos; τ/τ_neg]
+        self._t0, self._t1 = self._t[:N_JOINTS], self._t[N_JOINTS:]
+        self._ones = np.ones(N_JOINTS)  # an array operand: numpy adds it faster than the scalar 1.0
 
     def __call__(self, gamma: np.ndarray) -> np.ndarray:
-        out = np.multiply(gamma, self._ip)
-        np.multiply(gamma, self._ineg, out=self._t)
-        np.maximum(out, self._t, out=out)
-        np.subtract(1.0, out, out=out)
-        return out
+        """cl (7,) of Γ̂ (7,) N·m, a new array."""
+        _f64(gamma).dot(self._A, self._t)
+        return np.add(np.minimum(self._t0, self._t1), self._ones)
 
 
 # ----------------------------------------------------------------------------------------- wrapper
@@ -457,6 +471,7 @@ class Estimator:
         self.scheme: str = _check_scheme(cfg["estimator.scheme"])
         self.cfg = cfg
         self._pin = _pinocchio_frames(model)
+        self._row_cache: tuple[np.ndarray, np.ndarray, tuple[np.ndarray, ...]] | None = None
 
     @staticmethod
     def _kalman_args(cfg: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
@@ -489,62 +504,102 @@ class Estimator:
         """Restart the Kalman filter from eq. 13 (scheme A has no state)."""
         self.kalman.reset()
 
+    def _rows(self) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+        """(C.ravel(), the rows of C) for the current contributions buffer ``self._C`` (views, cached
+        while the buffer is the same object: a new Kalman filter brings a new buffer)."""
+        C = self._C
+        cached = self._row_cache
+        if cached is None or cached[0] is not C:
+            cached = self._row_cache = (C, C.reshape(-1), tuple(C))
+        return cached[1], cached[2]
+
     def contributions(self, q: np.ndarray, wrench: Mapping[str, np.ndarray]) -> np.ndarray:
         """Stacked contributions (3, 7) N·m at pose ``q`` (rad): row i is J_s^T F_s for SENSORS[i].
         An internal buffer, overwritten by the next call."""
         J = self._model.sensor_jacobians(q)
-        C = self._C
+        rows = self._rows()[1]
         for i, s in enumerate(SENSORS):
-            np.dot(wrench[s], J[s], out=C[i])
-        return C
+            _f64(wrench[s]).dot(J[s], rows[i])  # the product of sensor_contributions (np.dot), into row i
+        return self._C
 
     def step(self, sample: SensorSample) -> TorqueEstimate:
         """Γ̂ of the configured scheme for one sensor sample; ``seq``, ``t_ns`` and ``arm`` are copied.
 
         Raises SafetyError (before touching any filter state) if a contribution is not finite.
 
-        The per-cycle path (≤ 10 µs per arm is the goal): with an :class:`exo_ul8.model.ArmModel` the
-        Jacobians come straight from pinocchio (one ``computeJointJacobians`` + ``updateFramePlacements``,
-        one ``getFrameJacobian`` per sensor) and each contribution is computed by the same ``np.dot(F, J)``
-        as :func:`sensor_contributions`. The columns past a sensor are left as pinocchio writes them
-        (exactly +0.0 where the frame's kinematic support is joints 1..reach, checked once at construction;
-        otherwise the contribution's unreachable entries are set to 0.0 after the product): bit for bit what
-        the general path gives (each output entry of a vector-matrix product depends only on its column).
-        The contributions are written into the Kalman filter's input buffer, so scheme A, scheme B and the
-        message share them without copies."""
-        if self._pin is None:
-            C = self.contributions(sample.q, sample.wrench)
+        The per-cycle path (≤ 10 µs per arm is the goal; every numpy/pinocchio call costs 0.3-0.6 µs,
+        so the path is counted in calls): with an :class:`exo_ul8.model.ArmModel` the Jacobians come
+        straight from pinocchio (one ``computeJointJacobians``, one ``getFrameJacobian`` per sensor,
+        which places its frame itself: no ``updateFramePlacements``) and each contribution is the same
+        ``F @ J`` product as :func:`sensor_contributions`, written straight into row i of the Kalman
+        filter's input buffer. The columns past a sensor are left as pinocchio writes them (exactly +0.0
+        where the frame's kinematic support is joints 1..reach, checked once at construction; otherwise
+        set to 0.0 after the product): bit for bit what the general path (``model.sensor_jacobians``)
+        gives. Scheme A and the finiteness check are one product (:class:`HyperGainEstimator`'s row 7
+        sums the 21 contributions: any inf or NaN shows there), scheme B is the Kalman step on the
+        shared buffer, the comfort level three ufunc calls, and the message gets one copy of the
+        contributions (its three rows)."""
+        C = self._C
+        cached = self._row_cache
+        if cached is None or cached[0] is not C:
+            cached = self._row_cache = (C, C.reshape(-1), tuple(C))
+        flat, rows = cached[1], cached[2]
+        w = sample.wrench
+        pin_ = self._pin
+        if pin_ is None:
+            J = self._model.sensor_jacobians(sample.q)
+            for i, s in enumerate(SENSORS):
+                _f64(w[s]).dot(J[s], rows[i])
         else:
-            C = self._C
-            m, d, frames, local = self._pin
+            m, d, (f_u, f_f, f_h), local, tails = pin_
             q = sample.q
-            if q.__class__ is not np.ndarray or q.dtype != np.float64 or q.shape != (N_JOINTS,):
-                q = self._model._qv(q) if hasattr(self._model, "_qv") else np.asarray(q, dtype=np.float64)
+            if q.__class__ is not np.ndarray or q.dtype is not _F64 or q.shape != (N_JOINTS,):
+                q = self._model._qv(q)
             _pin_mod.computeJointJacobians(m, d, q)
-            _pin_mod.updateFramePlacements(m, d)
-            w = sample.wrench
-            for i, s, fid, n_cols in frames:
-                np.dot(w[s], _pin_mod.getFrameJacobian(m, d, fid, local), out=C[i])
-                if n_cols:  # only if the frame's support is not exactly joints 1..n_cols (see _pinocchio_frames)
-                    C[i, n_cols:] = 0.0
-        c = C.reshape(-1)
-        if not math.isfinite(np.dot(c, _ONES_21)):  # any inf or nan propagates into the sum
+            gfj = _pin_mod.getFrameJacobian
+            try:  # float64 arrays (every decoded or simulated sample): F @ J straight into row i
+                w[_S0].dot(gfj(m, d, f_u, local), rows[0])
+                w[_S1].dot(gfj(m, d, f_f, local), rows[1])
+                w[_S2].dot(gfj(m, d, f_h, local), rows[2])
+            except (AttributeError, TypeError):  # lists, other dtypes: the same product after conversion
+                for i, (s, fid) in enumerate(zip(SENSORS, (f_u, f_f, f_h), strict=True)):
+                    _f64(w[s]).dot(gfj(m, d, fid, local), rows[i])
+            for i, n_cols in tails:  # frames whose support is not exactly joints 1..reach (see _pinocchio_frames)
+                rows[i][n_cols:] = 0.0
+        g8 = self.hyper._W8.dot(flat)  # [Γ̂_A (7); Σ C]
+        if not math.isfinite(g8[N_JOINTS]):  # any inf or nan propagates into the sum
             bad = [s for i, s in enumerate(SENSORS) if not np.isfinite(C[i]).all()]
-            raise SafetyError(f"non-finite joint torque contribution from sensor(s) {bad} (seq {sample.seq})")
-        g_a = np.dot(self.hyper._W, c)  # HyperGainEstimator.step without its input checks
+            raise SafetyError(f"non-finite joint torque contribution from sensor(s) {bad or 'sum (overflow)'} "
+                              f"(seq {sample.seq})")
         g_b = self.kalman.step_buffer()
-        gamma = g_a if self.scheme == "A" else g_b
+        scheme = self.scheme
+        gamma = g8[:N_JOINTS] if scheme == "A" else g_b
         Cc = C.copy()
-        return TorqueEstimate(
-            arm=sample.arm, seq=sample.seq, t_ns=sample.t_ns, scheme=self.scheme, gamma=gamma,
-            contrib={"upper": Cc[0], "forearm": Cc[1], "handle": Cc[2]}, comfort=self._comfort(gamma),
-        )
+        contrib = {_S0: Cc[0], _S1: Cc[1], _S2: Cc[2]}
+        if _TE_POSITIONAL:  # the dataclass's own __init__, without keyword matching
+            return TorqueEstimate(sample.arm, sample.seq, sample.t_ns, 0, scheme, gamma, contrib, self._comfort(gamma))
+        return TorqueEstimate(arm=sample.arm, seq=sample.seq, t_ns=sample.t_ns, scheme=scheme, gamma=gamma,
+                              contrib=contrib, comfort=self._comfort(gamma))
 
 
-def _pinocchio_frames(model: Any) -> tuple[Any, Any, tuple[tuple[int, str, int, int], ...], Any] | None:
-    """(pinocchio model, data, ((row, sensor, frame id, reachable joints), ...), LOCAL) for the fast path
-    of :meth:`Estimator.step` when ``model`` is an :class:`exo_ul8.model.ArmModel`; None otherwise (then
-    ``model.sensor_jacobians`` is used)."""
+#: TorqueEstimate's fields in the order Estimator.step passes them positionally (checked at import: if
+#: the message gains or reorders a field, step falls back to keywords)
+_TE_POSITIONAL: bool = tuple(f.name for f in dataclasses.fields(TorqueEstimate)) == (
+    "arm", "seq", "t_ns", "run", "scheme", "gamma", "contrib", "comfort")
+_F64 = np.dtype(np.float64)
+
+
+def _f64(a: Any) -> np.ndarray:
+    """``a`` as a float64 array (no copy when it is one)."""
+    return a if a.__class__ is np.ndarray and a.dtype is _F64 else np.asarray(a, dtype=np.float64)
+
+
+def _pinocchio_frames(model: Any) -> tuple[Any, Any, tuple[int, int, int], Any, tuple[tuple[int, int], ...]] | None:
+    """(pinocchio model, data, frame ids in SENSORS order, LOCAL, ((row, reachable joints) of the frames
+    whose columns past the sensor must be zeroed, ...)) for the fast path of :meth:`Estimator.step` when
+    ``model`` is an :class:`exo_ul8.model.ArmModel`; None otherwise (then
+    ``model.sensor_jacobians`` is used, and also when this pinocchio's ``getFrameJacobian`` does not
+    place its frame itself: checked here once, so the fast path never reads a stale frame placement)."""
     from exo_ul8.model import SENSOR_FRAMES, ArmModel
 
     if not isinstance(model, ArmModel) or type(model).sensor_jacobians is not ArmModel.sensor_jacobians:
@@ -559,4 +614,31 @@ def _pinocchio_frames(model: Any) -> tuple[Any, Any, tuple[tuple[int, str, int, 
         support = list(m.supports[m.frames[fid].parentJoint])
         structural = support == list(range(n_cols + 1)) and all(m.joints[j].nv == 1 for j in support[1:])
         frames.append((i, s, fid, 0 if structural or n_cols >= N_JOINTS else n_cols))
-    return m, model.data, tuple(frames), _pin_mod.ReferenceFrame.LOCAL
+    if not _frame_jacobian_places_frame(m, [f[2] for f in frames]):
+        log.warning("pinocchio %s: getFrameJacobian reads a stale frame placement; the estimator takes the "
+                    "general path (model.sensor_jacobians)", getattr(_pin_mod, "__version__", "?"))
+        return None
+    fids = (frames[0][2], frames[1][2], frames[2][2])
+    tails = tuple((i, n_cols) for i, _s, _fid, n_cols in frames if n_cols)
+    return m, model.data, fids, _pin_mod.ReferenceFrame.LOCAL, tails
+
+
+def _frame_jacobian_places_frame(m: Any, frame_ids: list[int]) -> bool:
+    """True when ``getFrameJacobian`` after ``computeJointJacobians`` alone gives the same bits as after
+    ``updateFramePlacements`` too (pinocchio computes oMf of the frame inside getFrameJacobian), at a few
+    poses, on fresh data (whose frame placements are the identity, so a stale read would show)."""
+    rng = np.random.default_rng(0)
+    lo, hi = np.asarray(m.lowerPositionLimit), np.asarray(m.upperPositionLimit)
+    local = _pin_mod.ReferenceFrame.LOCAL
+    for _ in range(3):
+        q = lo + (hi - lo) * rng.uniform(0.1, 0.9, m.nq)
+        d_fast, d_full = m.createData(), m.createData()
+        _pin_mod.computeJointJacobians(m, d_fast, q)
+        _pin_mod.computeJointJacobians(m, d_full, q)
+        _pin_mod.updateFramePlacements(m, d_full)
+        for fid in frame_ids:
+            a = _pin_mod.getFrameJacobian(m, d_fast, fid, local)
+            b = _pin_mod.getFrameJacobian(m, d_full, fid, local)
+            if a.tobytes() != b.tobytes():
+                return False
+    return True

@@ -440,6 +440,87 @@ def test_fast_path_messages_do_not_alias_internal_buffers():
     np.testing.assert_array_equal(first.comfort, kept[2])
 
 
+@pytest.mark.filterwarnings("ignore:invalid value encountered in dot")  # inf * 0 in the finiteness row
+def test_fast_path_takes_lists_and_other_dtypes_as_the_same_numbers():
+    """A sample whose wrenches are lists or integer arrays (not the float64 arrays a decoder gives)
+    gives the same contributions as the float64 sample; a non-finite one is still refused."""
+    from exo_ul8.model import ArmModel
+
+    cfg = load_config(None).arm("right")
+    a, b = Estimator(cfg, ArmModel.load("right")), Estimator(cfg, ArmModel.load("right"))
+    rng = np.random.default_rng(11)
+    for i, kind in enumerate(["list", "int", "float32"]):
+        w = {x: np.round(rng.normal(scale=(20, 20, 20, 1, 1, 1))) for x in SENSORS}
+        conv = {"list": lambda v: v.tolist(), "int": lambda v: v.astype(np.int64),
+                "float32": lambda v: v.astype(np.float32)}[kind]
+        q = cfg["limits.q_min"] + 0.2
+        ta = a.step(SensorSample(arm="right", seq=i, t_ns=i, q=q, wrench=w))
+        tb = b.step(SensorSample(arm="right", seq=i, t_ns=i, q=q.tolist(), wrench={x: conv(v) for x, v in w.items()}))
+        for x in SENSORS:
+            assert ta.contrib[x].tobytes() == tb.contrib[x].tobytes(), (kind, x)
+        assert ta.gamma.tobytes() == tb.gamma.tobytes()
+    bad = {x: [0.0] * 6 for x in SENSORS}
+    bad["handle"][3] = float("inf")
+    with pytest.raises(SafetyError, match="handle"):
+        b.step(SensorSample(arm="right", seq=9, t_ns=9, q=cfg["limits.q_min"] + 0.2, wrench=bad))
+
+
+def test_fast_path_builds_the_same_message_as_the_keyword_constructor():
+    """Estimator.step passes TorqueEstimate's fields positionally (checked against the dataclass at
+    import): the message equals the keyword construction, field for field."""
+    import dataclasses
+
+    from exo_ul8.model import ArmModel
+    from services.estimator import core
+
+    assert core._TE_POSITIONAL  # the positional path is the one taken (else a field was added: update step)
+    cfg = load_config(None).arm("left")
+    est = Estimator(cfg, ArmModel.load("left"))
+    rng = np.random.default_rng(12)
+    t = est.step(SensorSample(arm="left", seq=3, t_ns=30, q=cfg["limits.q_min"] + 0.3, wrench=random_wrenches(rng)))
+    kw = TorqueEstimate(arm="left", seq=3, t_ns=30, scheme=t.scheme, gamma=t.gamma, contrib=t.contrib,
+                        comfort=t.comfort)
+    for f in dataclasses.fields(TorqueEstimate):
+        assert getattr(t, f.name) is getattr(kw, f.name) or getattr(t, f.name) == getattr(kw, f.name), f.name
+    assert t.encode() == kw.encode()
+
+
+def test_the_fast_path_skips_frame_placements_only_where_pinocchio_places_the_frame():
+    """getFrameJacobian computes its frame's placement itself in this pinocchio (checked at construction;
+    otherwise the estimator takes the general path)."""
+    from exo_ul8.model import ArmModel
+    from services.estimator.core import _frame_jacobian_places_frame
+
+    model = ArmModel.load("right")
+    assert _frame_jacobian_places_frame(model.model, list(Estimator(load_config(None).arm("right"), model)._pin[2]))
+
+
+def test_scheme_b_matches_filterpy_to_rtol_1e_12():
+    """Scheme B of the wrapper (Jacobians, contributions, scheduled gain) against a plain filterpy
+    KalmanFilter fed the same measurement z̄, over 300 steps (past the schedule: the cached gain)."""
+    from filterpy.kalman import KalmanFilter
+
+    from exo_ul8.model import ArmModel
+
+    cfg = load_config(None).arm("right").with_changes({"estimator.scheme": "B"})
+    model = ArmModel.load("right")
+    est = Estimator(cfg, model)
+    kf = KalmanFilter(dim_x=7, dim_z=15)
+    kf.F, kf.H = np.eye(7), H_MEAS.copy()
+    kf.Q = cfg.dt * np.diag(cfg["estimator.kalman.q"])
+    kf.R = np.diag(np.concatenate([cfg["estimator.kalman.r_upper"], cfg["estimator.kalman.r_forearm"],
+                                   cfg["estimator.kalman.r_handle"]]))
+    kf.P = cfg.dt * np.diag(cfg["estimator.kalman.q"])
+    rng = np.random.default_rng(13)
+    for i in range(300):
+        s = SensorSample(arm="right", seq=i, t_ns=i, q=rng.uniform(cfg["limits.q_min"], cfg["limits.q_max"]),
+                         wrench=random_wrenches(rng, 5.0))
+        t = est.step(s)
+        kf.predict()
+        kf.update(measurement_vector(sensor_contributions(model.sensor_jacobians(s.q), s.wrench)))
+        np.testing.assert_allclose(t.gamma, kf.x[:, 0], rtol=1e-12, atol=1e-12)
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_filterpy_recursion_is_bit_for_bit_filterpy(seed):
     """The replica of filterpy's predict()/update() (so that the estimator does not import scipy) gives
