@@ -9,9 +9,10 @@ owns everything a service needs once per process, whatever it hosts:
   (recorder, mirror, operator tools), then hands the message *directly* to the handlers of the
   components of this process that read that key: synchronously, in the publishing call, so an
   estimator and a reference hosted together run one callback chain per sensor sample. A local
-  reader gets a checked copy (the contract's field checks, without msgpack, its arrays read-only),
-  so the composed layout accepts exactly what the separate layout decodes and a reader can never
-  alter what another reader or the writer holds. A raw reader (the recorder) gets the encoded bytes.
+  reader gets a checked copy (the bytes just published, decoded once more with the contract's checks,
+  a lean v2 decode; its arrays read-only), so the composed layout accepts exactly what the separate
+  layout decodes and a reader can never alter what another reader or the writer holds. A raw reader
+  (the recorder) gets the encoded bytes.
   A key written in this process is read from the local writer only (no Zenoh subscriber for it), and
   no publication of this process comes back to it over Zenoh: publishers are declared with
   ``allowed_destination=Locality.REMOTE`` and subscribers with ``allowed_origin=Locality.REMOTE``.
@@ -50,11 +51,10 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import msgpack
-import numpy as np
 import zenoh
 
 from exo_runtime.session import add_zenoh_args, connect_with_retry
@@ -131,20 +131,38 @@ class Output:
             self._host._deliver_local(self.key, None, payload, self._readers)
 
 
-def local_copy(msg: Message) -> Message:
-    """What a local reader gets: the message through the contract's field checks (the same ones
-    ``decode`` applies, so a malformed message raises :class:`DecodeError` exactly as on the wire),
-    as a new message whose arrays are read-only."""
-    out = type(msg).from_dict(msg.to_dict())
-    for f in fields(out):
-        v = getattr(out, f.name)
-        if isinstance(v, np.ndarray):
-            v.flags.writeable = False
-        elif isinstance(v, dict):
+def local_copy(msg: Message, payload: bytes | None = None) -> Message:
+    """What a local reader gets: the message's wire bytes (``payload``, the bytes just published for it,
+    or its encoding) decoded again, with every check a remote reader's decoder applies (a malformed
+    message raises :class:`DecodeError` exactly as on the wire), as a new message whose arrays are
+    read-only. The composed layout so accepts exactly what the separate layout decodes, at the cost
+    of one lean decode (v2: ~10 µs) instead of the JSON form's round trip."""
+    out = type(msg).decode(payload if payload is not None else msg.encode())
+    for name, per_sensor in _array_fields(type(out)):
+        v = getattr(out, name)
+        if per_sensor:
             for a in v.values():
-                if isinstance(a, np.ndarray):
-                    a.flags.writeable = False
+                a.flags.writeable = False
+        else:
+            v.flags.writeable = False
     return out
+
+
+_ARRAY_FIELDS: dict[type, tuple[tuple[str, bool], ...]] = {}
+
+
+def _array_fields(cls: type[Message]) -> tuple[tuple[str, bool], ...]:
+    """(name, per-sensor map) of the fields of ``cls`` that decode to arrays (vectors, bool vectors,
+    per-sensor vectors), computed once per class."""
+    got = _ARRAY_FIELDS.get(cls)
+    if got is None:
+        from exo_ul8.messages import BoolVec, PerSensor, Vec, specs
+
+        got = tuple((name, isinstance(sp.kind, PerSensor)) for name, sp in specs(cls).items()
+                    if isinstance(sp.kind, (Vec, BoolVec))
+                    or (isinstance(sp.kind, PerSensor) and isinstance(sp.kind.item, (Vec, BoolVec))))
+        _ARRAY_FIELDS[cls] = got
+    return got
 
 
 # --------------------------------------------------------------------------- component side
@@ -527,7 +545,7 @@ class Host:
                 continue
             if checked is None:
                 try:
-                    checked = local_copy(msg) if msg is not None else inp.msg_type.decode(payload)
+                    checked = local_copy(msg, payload) if msg is not None else inp.msg_type.decode(payload)
                 except Exception as e:
                     checked = e
             if isinstance(checked, BaseException):
