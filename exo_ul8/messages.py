@@ -30,6 +30,7 @@ import math
 import os
 import warnings
 from collections.abc import Callable
+from dataclasses import MISSING as MISSING_FIELD
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar, NoReturn, TypeVar, dataclass_transform
 
@@ -411,6 +412,8 @@ class BinaryV2(Codec):
     def __init__(self) -> None:
         self._plans: dict[type, tuple] = {}
         self._zero: dict[int, np.ndarray] = {}
+        self._fast_dec: dict[type, Callable[[dict[str, Any]], Any]] = {}
+        self._fast_enc: dict[type, Callable[[Any], dict[str, Any]]] = {}
 
     def _zeros(self, n: int) -> np.ndarray:
         z = self._zero.get(n)
@@ -445,6 +448,13 @@ class BinaryV2(Codec):
 
     # -- encode
     def to_dict(self, msg: Message) -> dict[str, Any]:
+        fast = self._fast_enc.get(type(msg))
+        if fast is None:
+            fast = self._fast_enc[type(msg)] = _compile_encoder(self, type(msg))
+        return fast(msg)
+
+    def _to_dict(self, msg: Message) -> dict[str, Any]:
+        """The generic encoder (the compiled one, :func:`_compile_encoder`, is straight-line code for it)."""
         d: dict[str, Any] = {"v": 2}
         for name, op, spec, _x in self._plan(type(msg))[0]:
             v = getattr(msg, name)
@@ -464,6 +474,16 @@ class BinaryV2(Codec):
 
     # -- decode
     def from_dict(self, cls: type[M], d: dict[str, Any]) -> M:
+        fast = self._fast_dec.get(cls)
+        if fast is None:
+            fast = self._fast_dec[cls] = _compile_decoder(self, cls)
+        msg = fast(d)
+        # the compiled decoder takes only payloads it can accept with certainty; anything else (a bad
+        # payload, an unusual but valid one) goes through the generic decoder, which names the bad field
+        return msg if msg is not None else self._from_dict(cls, d)
+
+    def _from_dict(self, cls: type[M], d: dict[str, Any]) -> M:
+        """The generic decoder: every check, with an error naming the field."""
         fields_, n_floats = self._plan(cls)
         kw: dict[str, Any] = {}
         blobs: list[bytes] = []
@@ -513,6 +533,122 @@ class BinaryV2(Codec):
                     kw[name] = {SENSORS[0]: a[off:off + n], SENSORS[1]: a[off + n:off + 2 * n],
                                 SENSORS[2]: a[off + 2 * n:off + 3 * n]}
         return cls(**kw)
+
+
+def _compile_decoder(codec: BinaryV2, cls: type[M]) -> Callable[[dict[str, Any]], M | None]:
+    """A straight-line decoder of ``cls`` for v2 payloads (generated once per class): the happy path of
+    :meth:`BinaryV2._from_dict` with the same results, returning None as soon as a value is not of the
+    exact type and range it accepts without doubt (then the generic decoder runs and names the field).
+    Checks per field: exact type (``int``/``str``/``float``/``bool``/``bytes``/``list``, so bools are not
+    ints), range or enum, byte length; one ``np.frombuffer`` of all float64 bytes and one finiteness
+    check for the whole message, as the generic decoder."""
+    fields_, n_floats = codec._plan(cls)
+    dflt = {f.name: f for f in fields(cls)}
+    env: dict[str, Any] = {"_cls": cls, "_np": np, "_F64": _F64, "_isfinite": math.isfinite, "_MISSING": _NO_DEFAULT,
+                           "_INT_MAX": _INT_MAX, "_zeros": codec._zeros(max(n_floats, 1)), "_BD": _BOOL_BYTES_DELETE,
+                           "_bool": bool}
+    lines = ["def _dec(d):", "    get = d.get"]
+    args: list[str] = []
+    blobs: list[str] = []
+    views: dict[str, str] = {}
+    for i, (name, op, spec, x) in enumerate(fields_):
+        v = f"v{i}"
+        lines.append(f"    {v} = get({name!r}, _MISSING)")
+        if spec.optional:
+            f = dflt[name]
+            if op in ("vec", "svec") or f.default is MISSING_FIELD:
+                lines.append(f"    if {v} is _MISSING: return None")
+            else:
+                env[f"_d{i}"] = f.default  # what the dataclass gives when the generic decoder leaves it out
+                lines.append(f"    if {v} is _MISSING: {v} = _d{i}")
+        else:
+            lines.append(f"    if {v} is _MISSING: return None")
+        pre = "    el" if spec.optional and op not in ("vec", "svec") and dflt[name].default is not MISSING_FIELD \
+            else "    "
+        k = spec.kind
+        if op in ("vec", "svec"):
+            off, n = x
+            m = n * (len(SENSORS) if op == "svec" else 1)
+            lines.append(f"    if {v}.__class__ is not bytes or len({v}) != {8 * m}: return None")
+            blobs.append(v)
+            if op == "vec":
+                views[name] = f"a[{off}:{off + n}]"
+            else:
+                views[name] = "{" + ", ".join(f"{sn!r}: a[{off + j * n}:{off + (j + 1) * n}]"
+                                              for j, sn in enumerate(SENSORS)) + "}"
+            args.append(f"__{name}")
+        elif op == "bools":
+            lines.append(f"    if {v}.__class__ is not bytes or len({v}) != {x} or {v}.translate(None, _BD):"
+                         " return None")
+            lines.append(f"    {v} = _np.frombuffer({v}, dtype=_bool).copy()")
+            args.append(v)
+        elif op == "slist" and isinstance(k, PerSensor) and isinstance(k.item, Int):
+            lo = k.item.lo
+            lines.append(f"    if {v}.__class__ is not list or len({v}) != {len(SENSORS)}: return None")
+            for j in range(len(SENSORS)):
+                lines.append(f"    if {v}[{j}].__class__ is not int or not ({lo} <= {v}[{j}] <= _INT_MAX): return None")
+            lines.append(f"    {v} = {{" + ", ".join(f"{sn!r}: {v}[{j}]" for j, sn in enumerate(SENSORS)) + "}")
+            args.append(v)
+        elif op == "plain" and isinstance(k, Int):
+            lines.append(f"{pre}if {v}.__class__ is not int or not ({k.lo} <= {v} <= _INT_MAX): return None")
+            args.append(v)
+        elif op == "plain" and isinstance(k, Str):
+            if k.choices is None:
+                lines.append(f"{pre}if {v}.__class__ is not str: return None")
+            else:
+                env[f"_c{i}"] = frozenset(k.choices)
+                lines.append(f"{pre}if {v}.__class__ is not str or {v} not in _c{i}: return None")
+            args.append(v)
+        elif op == "plain" and isinstance(k, Float):
+            lines.append(f"{pre}if {v}.__class__ is not float or not _isfinite({v}): return None")
+            args.append(v)
+        elif op == "plain" and isinstance(k, Bool):
+            lines.append(f"{pre}if {v}.__class__ is not bool: return None")
+            args.append(v)
+        else:  # another kind (counters, ...): its own check (it raises DecodeError naming the field)
+            env[f"_k{i}"] = k.check
+            lines.append(f"    {v} = _k{i}({name!r}, {v})")
+            args.append(v)
+    if blobs:
+        lines.append("    a = _np.frombuffer(" + " + ".join(blobs) + ", dtype=_F64)")
+        lines.append("    a = a.copy()" if _F64.isnative else "    a = a.astype(_np.float64)")
+        lines.append("    if not _isfinite(a.dot(_zeros)): return None")
+        for name, expr in views.items():
+            lines.append(f"    __{name} = {expr}")
+    lines.append("    return _cls(" + ", ".join(args) + ")")
+    exec("\n".join(lines), env)  # noqa: S102 - code generated from the field declarations above, no input
+    return env["_dec"]
+
+
+def _compile_encoder(codec: BinaryV2, cls: type[Message]) -> Callable[[Message], dict[str, Any]]:
+    """A straight-line :meth:`BinaryV2._to_dict` of ``cls`` (generated once per class): the same dict,
+    key for key and byte for byte."""
+    fields_, _n = codec._plan(cls)
+    env: dict[str, Any] = {"_np": np, "_F64": _F64, "_bool": bool, "_b": b"".join}
+    lines = ["def _enc(m):", "    d = {'v': 2}"]
+    for i, (name, op, spec, _x) in enumerate(fields_):
+        v = f"v{i}"
+        lines.append(f"    {v} = m.{name}")
+        if op == "vec":
+            lines.append(f"    d[{name!r}] = _np.asarray({v}, dtype=_F64).tobytes()")
+        elif op == "svec":
+            lines.append(f"    d[{name!r}] = _b([" + ", ".join(f"_np.asarray({v}[{sn!r}], dtype=_F64).tobytes()"
+                                                         for sn in SENSORS) + "])")
+        elif op == "bools":
+            lines.append(f"    d[{name!r}] = _np.asarray({v}, dtype=_bool).tobytes()")
+        elif op == "slist":
+            env[f"_p{i}"] = spec.kind.item.plain
+            lines.append(f"    d[{name!r}] = [" + ", ".join(f"_p{i}({v}[{sn!r}])" for sn in SENSORS) + "]")
+        else:
+            env[f"_p{i}"] = spec.kind.plain
+            if spec.optional:
+                env[f"_d{i}"] = spec.kind.default()
+                lines.append(f"    if not (isinstance({v}, (int, str)) and {v} == _d{i}): d[{name!r}] = _p{i}({v})")
+            else:
+                lines.append(f"    d[{name!r}] = _p{i}({v})")
+    lines.append("    return d")
+    exec("\n".join(lines), env)  # noqa: S102 - code generated from the field declarations above, no input
+    return env["_enc"]
 
 
 #: the codec of each wire version this build reads; :data:`CODEC` writes the wire, :data:`JSON_CODEC`

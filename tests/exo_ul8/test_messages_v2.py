@@ -205,3 +205,57 @@ def test_codec_plans_are_per_class():
     c = BinaryV2()
     assert c._plan(SensorSample)[1] == 7 + 7 + 3 * 6
     assert c._plan(TorqueEstimate)[1] == 7 + 3 * 7 + 7
+
+
+# ------------------------------------------------------------------ compiled decoder / encoder
+def _generic_or_error(cls, d):
+    try:
+        return CODECS[2]._from_dict(cls, d)
+    except DecodeError as e:
+        return e
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_compiled_encoder_gives_the_generic_dict(seed):
+    c = CODECS[2]
+    for m in messages(seed):
+        fast, generic = c.to_dict(m), c._to_dict(m)
+        assert list(fast) == list(generic) and fast == generic
+        m.run = 77
+        assert c.to_dict(m) == c._to_dict(m) and "run" in c.to_dict(m)
+
+
+@settings(max_examples=600, deadline=None)
+@given(st.sampled_from(range(len(TYPES))), st.data())
+def test_compiled_decoder_agrees_with_the_generic_one(idx, data):
+    """Valid or mutated (one field replaced by a leaf, or random bytes of the same length, or left out):
+    the compiled decoder (with its fallback) gives the generic decoder's message, bit for bit, or the
+    same DecodeError."""
+    m = messages(data.draw(st.integers(0, 3)))[idx]
+    d = _v2(m)
+    how = data.draw(st.sampled_from(["none", "leaf", "bytes", "drop", "run"]))
+    name = data.draw(st.sampled_from(sorted(k for k in d if k != "v")))  # the version: Message.from_dict's
+    if how == "leaf":
+        d[name] = data.draw(_leaf)
+    elif how == "bytes" and isinstance(d[name], bytes):
+        d[name] = data.draw(st.binary(min_size=len(d[name]), max_size=len(d[name])))
+    elif how == "drop":
+        del d[name]
+    elif how == "run":
+        d["run"] = data.draw(st.one_of(st.integers(-5, 2**64), st.booleans(), st.floats()))
+    want = _generic_or_error(type(m), d)
+    try:
+        got = type(m).from_dict(d)
+    except DecodeError as e:
+        assert isinstance(want, DecodeError) and str(e) == str(want)
+        return
+    assert not isinstance(want, DecodeError), want
+    _same(got, want)
+
+
+def test_compiled_decoder_returns_fresh_writable_float64_arrays():
+    m = messages()[0]
+    back = SensorSample.decode(m.encode())
+    assert back.q.flags.writeable and back.q.dtype == np.float64
+    assert back.q.base is back.wrench["handle"].base is not None  # one array for the message, as the generic decoder
+    assert back.flags == m.flags and back.run == 0
