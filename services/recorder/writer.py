@@ -205,6 +205,19 @@ class TrialWriter:
                 n += 1
         return n
 
+    def write_records(self, records: Iterable[tuple[str, bytes, int, int]]) -> int:
+        """Store ``(key, payload bytes, log_time_ns, publish_time_ns)`` records under one lock, exactly as
+        :meth:`write_sample` with both times given would one by one, without its per-call argument checks:
+        for a caller writing its own freshly encoded messages (``exo replay``). Returns how many."""
+        n = 0
+        with self._lock:
+            self._check_open()
+            for key, payload, t, pub in records:
+                self._add(self._channel_id(key), payload, t, pub)
+                self._maybe_flush(t)
+                n += 1
+        return n
+
     def write_json(self, topic: str, schema: tuple[str, bytes] | None, data: bytes, log_time_ns: int) -> None:
         """One JSON message on ``topic`` (channel registered with ``schema`` = (name, JSON schema bytes), or
         schemaless) at ``log_time_ns`` (also its publish time): the live view layout (``exo-recorder --view``)."""

@@ -19,14 +19,15 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+import msgpack
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-from exo_analysis.recording import iter_decoded, topics_of
+from exo_analysis.recording import iter_decoded, iter_raw, topics_of
 from exo_ul8 import ARMS, keys
 from exo_ul8.config import load_config
-from exo_ul8.errors import ExoError, RecordingError
-from exo_ul8.messages import EStop, JointReference, SensorSample, TorqueEstimate
+from exo_ul8.errors import DecodeError, ExoError, RecordingError
+from exo_ul8.messages import MODES, SCHEMES, EStop, JointReference, SensorSample, TorqueEstimate
 from exo_ul8.model import ArmModel
 from services.estimator.core import Estimator
 from services.recorder.api import TrialWriter
@@ -72,6 +73,54 @@ class ArmReplay:
         return torque, ref
 
 
+def _light_event(msg_type: type, data: bytes) -> tuple[str, int, str, str | None] | None:
+    """(arm, seq, scheme, mode or None) of a recorded torque or reference, read from its msgpack map
+    without decoding its vectors (the schedule needs only these fields); None if they are not plainly
+    valid (then the full decoder decides, as before)."""
+    try:
+        d = msgpack.unpackb(data, raw=False, strict_map_key=False)
+    except Exception:  # msgpack raises several unrelated types
+        return None
+    if d.__class__ is not dict or d.get("v") not in (1, 2):
+        return None
+    arm, seq, scheme = d.get("arm"), d.get("seq"), d.get("scheme")
+    if arm not in ARMS or seq.__class__ is not int or seq < 0 or scheme not in SCHEMES:
+        return None
+    if msg_type is TorqueEstimate:
+        return arm, seq, scheme, None
+    mode = d.get("mode")
+    if mode not in MODES:
+        return None
+    return arm, seq, scheme, mode
+
+
+def _schedule(in_path: str | Path, counts: dict[str, int]) -> dict[str, dict[int, list]]:
+    """seq -> [torque scheme, reference scheme, reference mode] per arm, from the recorded torques and
+    references (a light read of the fields it needs; a payload that is not plainly valid goes through the
+    full decoder and is skipped if that refuses it)."""
+    schedule: dict[str, dict[int, list]] = {a: {} for a in ARMS}
+    kinds = {keys.torque(a): TorqueEstimate for a in ARMS} | {keys.reference(a): JointReference for a in ARMS}
+    for topic, data, _log, _pub in iter_raw(in_path, [t for t in kinds if t in counts]):
+        cls = kinds[topic]
+        ev = _light_event(cls, data)
+        if ev is None:
+            try:
+                msg = cls.decode(data)
+            except DecodeError:
+                continue
+            ev = (msg.arm, msg.seq, msg.scheme, getattr(msg, "mode", None))
+        arm, seq, scheme, mode = ev
+        e = schedule[arm].setdefault(seq, [None, None, None])
+        if cls is TorqueEstimate:
+            e[0] = scheme
+        else:
+            e[1], e[2] = scheme, mode
+    return schedule
+
+
+_WRITE_BATCH = 1024
+
+
 def replay(in_path: str | Path, config_path: str | Path | None, out_path: str | Path, scheme: str | None = None,
            progress: bool = True) -> dict[str, int]:
     """Replay ``in_path`` into ``out_path``; returns counts per written key."""
@@ -80,19 +129,13 @@ def replay(in_path: str | Path, config_path: str | Path | None, out_path: str | 
     n_sensors = sum(counts.get(keys.sensors(a), 0) for a in ARMS)
     if n_sensors == 0:
         raise RecordingError(f"{str(in_path)!r} holds no sensor samples (no exo/right/sensors or exo/left/sensors)")
-    schedule: dict[str, dict[int, list]] = {a: {} for a in ARMS}
-    if scheme is None:
-        rec_topics = [keys.torque(a) for a in ARMS] + [keys.reference(a) for a in ARMS]
-        for _topic, msg, _t in iter_decoded(in_path, [t for t in rec_topics if t in counts]):
-            ev = schedule[msg.arm].setdefault(msg.seq, [None, None, None])
-            if isinstance(msg, TorqueEstimate):
-                ev[0] = msg.scheme
-            else:
-                ev[1], ev[2] = msg.scheme, msg.mode
+    schedule: dict[str, dict[int, list]] = {a: {} for a in ARMS} if scheme is not None else _schedule(in_path, counts)
     arms: dict[str, ArmReplay] = {}
     written: Counter = Counter()
     writer = TrialWriter(str(out_path))
     console = Console(stderr=True)
+    pending: list[tuple[str, bytes, int, int]] = []
+    torque_key, reference_key = {a: keys.torque(a) for a in ARMS}, {a: keys.reference(a) for a in ARMS}
     try:
         with Progress(TextColumn("replay"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                       TimeRemainingColumn(), console=console, disable=not progress or n_sensors < 20000) as bar:
@@ -104,13 +147,17 @@ def replay(in_path: str | Path, config_path: str | Path | None, out_path: str | 
                     sch = {k: tuple(v) for k, v in schedule[s.arm].items()} or None
                     a = arms[s.arm] = ArmReplay(s.arm, dep.arm(s.arm), scheme, sch)
                 torque, ref = a.step(s)
-                writer.write_sample(keys.torque(s.arm), torque.encode(), log_time, torque.t_ns)
-                written[keys.torque(s.arm)] += 1
+                pending.append((torque_key[s.arm], torque.encode(), log_time, torque.t_ns))
+                written[torque_key[s.arm]] += 1
                 if ref is not None:
-                    writer.write_sample(keys.reference(s.arm), ref.encode(), log_time, ref.t_ns)
-                    written[keys.reference(s.arm)] += 1
+                    pending.append((reference_key[s.arm], ref.encode(), log_time, ref.t_ns))
+                    written[reference_key[s.arm]] += 1
+                if len(pending) >= _WRITE_BATCH:
+                    writer.write_records(pending)  # the same records write_sample would write, in one lock
+                    pending.clear()
                 if i % 2000 == 0:
                     bar.update(task, completed=i)
+            writer.write_records(pending)
             bar.update(task, completed=n_sensors)
     finally:
         writer.close()
