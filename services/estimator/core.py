@@ -435,7 +435,11 @@ class _Comfort:
 
     def __call__(self, gamma: np.ndarray) -> np.ndarray:
         """cl (7,) of Γ̂ (7,) N·m, a new array."""
-        _f64(gamma).dot(self._A, self._t)
+        return self.of_f64(_f64(gamma))
+
+    def of_f64(self, gamma: np.ndarray) -> np.ndarray:
+        """:meth:`__call__` of a float64 array (7,) (Estimator.step's own Γ̂: no conversion)."""
+        gamma.dot(self._A, self._t)
         return np.add(np.minimum(self._t0, self._t1), self._ones)
 
 
@@ -577,9 +581,10 @@ class Estimator:
         Cc = C.copy()
         contrib = {_S0: Cc[0], _S1: Cc[1], _S2: Cc[2]}
         if _TE_POSITIONAL:  # the dataclass's own __init__, without keyword matching
-            return TorqueEstimate(sample.arm, sample.seq, sample.t_ns, 0, scheme, gamma, contrib, self._comfort(gamma))
+            return TorqueEstimate(sample.arm, sample.seq, sample.t_ns, 0, scheme, gamma, contrib,
+                                  self._comfort.of_f64(gamma))
         return TorqueEstimate(arm=sample.arm, seq=sample.seq, t_ns=sample.t_ns, scheme=scheme, gamma=gamma,
-                              contrib=contrib, comfort=self._comfort(gamma))
+                              contrib=contrib, comfort=self._comfort.of_f64(gamma))
 
 
 #: TorqueEstimate's fields in the order Estimator.step passes them positionally (checked at import: if
