@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import logging
 import numbers
+import struct
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -30,6 +31,7 @@ from pathlib import Path
 from typing import IO, Any, Protocol
 
 import msgpack
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 from exo_ul8 import ARMS
@@ -85,6 +87,63 @@ def _check_time(name: str, v: Any) -> int:
     return int(v)
 
 
+_MESSAGE_HEADER = struct.Struct("<BQHIQQ")  # MCAP Message record: opcode, length, channel, sequence, log, publish
+_MESSAGE_OPCODE = 0x05
+_MESSAGE_FIXED_B = 2 + 4 + 8 + 8  # the record's fields before the data
+
+
+class _LeanMessages:
+    """``mcap.writer.Writer.add_message`` for chunked files in a few operations: the same statistics,
+    chunk message index and Message record bytes (one ``struct.pack`` instead of seven writes and two
+    seeks), then the writer's own chunk-size check. It uses the writer's private state, so it is only
+    built when that state looks as this code expects (:meth:`of`); the test suite checks that a file
+    written through it is byte for byte the file ``Writer.add_message`` writes."""
+
+    def __init__(self, w: Writer):
+        self._w = w  # its private state is read at every call (never a stale reference)
+
+    @classmethod
+    def of(cls, w: Writer) -> _LeanMessages | None:
+        try:
+            lean = cls(w)
+            cb, st = w._Writer__chunk_builder, w._Writer__statistics  # type: ignore[attr-defined]
+            w._Writer__maybe_finalize_chunk  # type: ignore[attr-defined]  # noqa: B018
+            ok = (cb is not None and isinstance(cb.message_indices, dict) and hasattr(cb, "num_messages")
+                  and hasattr(cb.record_writer, "write") and hasattr(st, "channel_message_counts")
+                  and hasattr(st, "message_count"))
+        except AttributeError:
+            return None
+        return lean if ok else None
+
+    def add(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
+        w = self._w
+        st, cb = w._Writer__statistics, w._Writer__chunk_builder  # type: ignore[attr-defined]
+        if st.message_count == 0:
+            st.message_start_time = log_time
+        elif log_time < st.message_start_time:
+            st.message_start_time = log_time
+        if log_time > st.message_end_time:
+            st.message_end_time = log_time
+        st.channel_message_counts[channel_id] += 1
+        st.message_count += 1
+        if cb.num_messages == 0:
+            cb.message_start_time = log_time
+        elif log_time < cb.message_start_time:
+            cb.message_start_time = log_time
+        if log_time > cb.message_end_time:
+            cb.message_end_time = log_time
+        rb = cb.record_writer
+        index = cb.message_indices.get(channel_id)
+        if not index:
+            index = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        index.records.append((log_time, rb.count))
+        cb.num_messages += 1
+        rb.write(_MESSAGE_HEADER.pack(_MESSAGE_OPCODE, _MESSAGE_FIXED_B + len(data), channel_id, sequence, log_time,
+                                      publish_time))
+        rb.write(data)
+        w._Writer__maybe_finalize_chunk()  # type: ignore[attr-defined]
+
+
 class TrialWriter:
     """One MCAP file per trial.
 
@@ -92,7 +151,9 @@ class TrialWriter:
     ``models`` maps arm -> model whose URDF :meth:`add_urdfs` attaches (default: loaded lazily with
     :meth:`exo_ul8.model.ArmModel.load`). ``compression``: "zstd" | "lz4" | "none". ``transforms``,
     ``tf_rate_hz`` and ``shoulder_offsets_m`` are accepted for old callers and ignored: the writer no
-    longer derives anything live (see :mod:`services.viewer.export`).
+    longer derives anything live (see :mod:`services.viewer.export`). ``lean_messages`` (default):
+    message records through :class:`_LeanMessages` (the same bytes as ``Writer.add_message``, a third
+    of its cost); False: the mcap library's own ``add_message``.
     """
 
     def __init__(self, path: str | Path, *, chunk_size: int = 512 * 1024, flush_interval_s: float = 1.0,
@@ -100,7 +161,7 @@ class TrialWriter:
                  models: Mapping[str, Kinematics] | None = None,
                  shoulder_offsets_m: Mapping[str, tuple[float, float, float]] | None = None,
                  profile: str = "exo_ul8",
-                 clock_ns: Callable[[], int] = time.time_ns):
+                 clock_ns: Callable[[], int] = time.time_ns, lean_messages: bool = True):
         if not isinstance(chunk_size, int) or chunk_size < 1024:
             raise RecordingError(f"chunk_size must be an integer >= 1024 bytes, got {chunk_size!r}")
         if not (flush_interval_s > 0.0):
@@ -121,6 +182,8 @@ class TrialWriter:
         self._w = Writer(self._file, chunk_size=2 * chunk_size, compression=comp[compression])
         self._w.start(profile=profile, library=f"exo_ul8 recorder / {_mcap_library()}")
         self._file.flush()
+        lean = _LeanMessages.of(self._w) if lean_messages else None
+        self._add_message = lean.add if lean is not None else self._w.add_message
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._seq: dict[int, int] = {}
@@ -163,7 +226,7 @@ class TrialWriter:
             publish_time_ns = log_time_ns
         seq = self._seq[cid]
         self._seq[cid] = (seq + 1) % _SEQ_MOD
-        self._w.add_message(cid, log_time_ns, payload, publish_time_ns, seq)
+        self._add_message(cid, log_time_ns, payload, publish_time_ns, seq)
         self.stats["messages"] += 1
         self.stats["bytes"] += len(payload)
         if self._chunk_first_log_ns is None:

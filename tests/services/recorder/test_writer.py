@@ -194,3 +194,37 @@ def test_misuse_is_a_typed_error(tmp_path):
         TrialWriter(tmp_path / "no" / "such" / "dir.mcap")
     with pytest.raises(RecordingError, match="compression"):
         TrialWriter(tmp_path / "y.mcap", compression="gzip")
+
+
+@pytest.mark.parametrize("chunk_size", [1024, 512 * 1024])
+def test_lean_message_records_write_the_bytes_of_mcap_add_message(tmp_path, chunk_size):
+    """The writer's lean message path (_LeanMessages) gives the file the mcap library's own
+    Writer.add_message gives, byte for byte: records, chunk indexes, statistics, summary. Small chunks
+    make many chunk boundaries; a clock step back and out-of-order publish times are included."""
+    from services.recorder.writer import _LeanMessages
+
+    rng = np.random.default_rng(5)
+    samples = []
+    t = 1_700_000_000_000_000_000
+    for k in range(3000):
+        key = [keys.sensors("right"), keys.torque("left"), keys.reference("right"), "exo/right/status/x"][k % 4]
+        t += int(rng.integers(-2_000, 1_000_000))  # occasionally backwards: clamped per channel
+        samples.append((key, bytes(rng.integers(0, 256, int(rng.integers(0, 600)), dtype=np.uint8)), t,
+                        int(rng.integers(0, 2**63))))
+    paths = {}
+    for lean in (True, False):
+        p = paths[lean] = tmp_path / f"lean_{lean}.mcap"
+        w = TrialWriter(p, chunk_size=chunk_size, lean_messages=lean)
+        assert (w._add_message.__self__.__class__ is _LeanMessages) is lean
+        for i, (key, payload, log_t, pub) in enumerate(samples):
+            if i % 3:
+                w.write_sample(key, payload, log_t, pub)
+            else:
+                w.write_records([(key, payload, log_t, pub)])
+            if i % 997 == 0:
+                w.flush()
+        w.add_metadata("trial", {"id": "x"})
+        w.close()
+    assert paths[True].read_bytes() == paths[False].read_bytes()
+    with open(paths[True], "rb") as f:
+        assert sum(1 for _ in make_reader(f).iter_messages()) == len(samples)
