@@ -31,9 +31,11 @@ from exo_ul8 import SENSORS
 from exo_ul8.messages import flag_names
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class CycleFacts:
-    """What a cycle's hold decision looks at (defaults: nothing wrong)."""
+    """What a cycle's hold decision looks at (defaults: nothing wrong). Built and read once per cycle and
+    never changed (not ``frozen``: its per-field ``object.__setattr__`` tripled the construction cost,
+    ~2 µs of every control cycle)."""
 
     armed: bool = False  #: the generator is armed at this point of the cycle
     estop: bool = False  #: an e-stop is latched
