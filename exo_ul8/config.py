@@ -77,6 +77,16 @@ SPEC: dict[str, Field] = {
     "estimator.kalman.r_upper": Field("float", [4.0] * 3, (3,), 1e-9, 1e9, unit="(N·m)^2"),
     "estimator.kalman.r_forearm": Field("float", [4.0] * 5, (5,), 1e-9, 1e9, unit="(N·m)^2"),
     "estimator.kalman.r_handle": Field("float", [4.0] * 7, (7,), 1e-9, 1e9, unit="(N·m)^2"),
+    "estimator.kalman.model": Field(
+        "str", "paper", choices=("paper", "per_cuff"),
+        doc="scheme B measurement model: paper (eq. 8-17, state Γ) or per_cuff (beyond the paper: state = "
+            "the 15 per-cuff contributions, Γ̂ = their sum; docs/tuning.md)"),
+    "estimator.kalman.q_upper": Field("float", [400.0] * 3, (3,), 1e-9, 1e9, unit="(N·m)^2/s",
+                                      doc="per_cuff model: process noise of (Ju^T Fu)_1:3"),
+    "estimator.kalman.q_forearm": Field("float", [400.0] * 5, (5,), 1e-9, 1e9, unit="(N·m)^2/s",
+                                        doc="per_cuff model: process noise of (Jf^T Ff)_1:5"),
+    "estimator.kalman.q_handle": Field("float", [400.0] * 7, (7,), 1e-9, 1e9, unit="(N·m)^2/s",
+                                       doc="per_cuff model: process noise of (Jw^T Fw)_1:7"),
     "reference.scheme": Field("str", "A", choices=("A", "B")),
     "reference.mode": Field("str", "admittance", choices=("admittance", "mirror")),
     "reference.pd.kp": _v7([0.25, 0.25, 0.3, 0.35, 1.0, 1.5, 1.5], 0.0, 100.0, "rad/s/(N·m)"),

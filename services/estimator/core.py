@@ -10,6 +10,8 @@ Jacobians J_s (6, 7) in m/rad (linear rows) and 1 (angular rows), Δt in s.
 - :class:`HyperGainEstimator` (scheme A, eq. 4): Γ̂_j = Σ_s α_{j,s} Γ̂_{j,s}.
 - :class:`KalmanEstimator` (scheme B, eq. 8-17): random-walk state Γ (7), stacked measurement
   z̄ (15), Joseph-form posterior: filterpy's ``KalmanFilter`` recursion (:class:`FilterpyRecursion`).
+  ``model="per_cuff"`` (opt-in, beyond the paper): the state is the 15 per-cuff contributions,
+  Γ̂ = their sum over the cuffs that reach each joint (:data:`KALMAN_MODELS`).
 - :func:`comfort_level` (eq. 6, Table I).
 - :class:`Estimator`: the per-arm convenience wrapper the service runs (model Jacobians at the
   sample's pose -> contributions -> both schemes -> comfort -> :class:`TorqueEstimate`).
@@ -50,6 +52,10 @@ MEAS_INDEX: np.ndarray = np.array(
 H_MEAS: np.ndarray = np.eye(N_JOINTS)[[j for s in SENSORS for j in range(SENSOR_REACH[s])]]
 #: S (15, 21): z̄ = S @ C.ravel()
 _SELECT: np.ndarray = np.eye(len(SENSORS) * N_JOINTS)[MEAS_INDEX]
+#: scheme B's measurement models (``estimator.kalman.model``): "paper" = eq. 8-17 (state Γ (7), H =
+#: H_MEAS: every cuff measures the whole Γ); "per_cuff" = state z̄ (15) (each cuff's own share, a
+#: random walk each), H = I15, output Γ̂ = H_MEAS^T z̄ = Σ_s (J_s^T F_s)_j (beyond the paper)
+KALMAN_MODELS: tuple[str, ...] = ("paper", "per_cuff")
 _ONES_21: np.ndarray = np.ones(len(SENSORS) * N_JOINTS)
 
 
@@ -196,43 +202,57 @@ class FilterpyRecursion:
 class KalmanEstimator:
     """Scheme B (eq. 8-17): Kalman filter of the human-applied joint torques, filterpy's recursion.
 
-    Model: Γ[k+1] = Γ[k] + Δt w_Γ[k] (eq. 8), z̄[k] = H Γ[k] + v[k] (eq. 10) with H (15, 7) =
-    [I3 0; I5 0; I7] and R = diag(r_upper, r_forearm, r_handle). Initialisation Pm[0] = Δt Q,
-    Γ̂[0] = 0 (eq. 13); prior Pp[k] = Pm[k-1] + Δt Q (eq. 14); gain (eq. 15); update
-    Γ̂[k] = (I - K H) Γ̂[k-1] + K z̄[k] (eq. 16); Joseph-form posterior (eq. 17).
+    Model ``"paper"`` (the default, the paper's scheme B): Γ[k+1] = Γ[k] + Δt w_Γ[k] (eq. 8),
+    z̄[k] = H Γ[k] + v[k] (eq. 10) with H (15, 7) = [I3 0; I5 0; I7] and R = diag(r_upper, r_forearm,
+    r_handle). Initialisation Pm[0] = Δt Q, Γ̂[0] = 0 (eq. 13); prior Pp[k] = Pm[k-1] + Δt Q (eq. 14);
+    gain (eq. 15); update Γ̂[k] = (I - K H) Γ̂[k-1] + K z̄[k] (eq. 16); Joseph-form posterior (eq. 17).
     This is filterpy's ``KalmanFilter`` with F = I, its Q = Δt·Q, H, R (paper eq. 8-17).
 
-    Units: ``q`` (7,) process noise intensity (N·m)^2/s, ``r_*`` measurement variances (N·m)^2, ``dt`` s.
+    Model ``"per_cuff"`` (opt-in, beyond the paper): each cuff carries its own share of the arm's
+    torque, Γ = Σ_s J_s^T F_s, so the state is the 15 per-cuff contributions x = z̄ (a random walk
+    each, per-step covariance Δt diag(q), q (15,) = [q_upper (3); q_forearm (5); q_handle (7)]),
+    H = I15, the same R, and the output Γ̂_j = Σ_s x_{s,j} over the cuffs that reach joint j
+    (Γ̂ = H^T x with the paper's H). Same eq. 13-17 otherwise (Pm[0] = Δt Q, x̂[0] = 0, Joseph form).
+
+    Units: ``q`` process noise intensity (N·m)^2/s ((7,) paper, (15,) per_cuff), ``r_*`` measurement
+    variances (N·m)^2, ``dt`` s.
 
     Speed (decided here): the covariance/gain recursion (eq. 14, 15, 17) does not depend on the data.
     Whenever the noise model is set (construction, :meth:`reset`, :meth:`set_noise`) filterpy's own
     recursion is run ahead on the covariance alone until the posterior is unchanged to ``rtol``
     (relative, max-abs) or for at most ``max_schedule`` steps; the gains K[k] it produced are stored as
-    ``M[k] = [I - K[k] H, K[k] S]`` (7 x 28, S selecting z̄ from the stacked contributions). Step k then
-    is one matrix-vector product ``Γ̂ = M[k] @ [Γ̂; C]``, which is exactly eq. 16 with filterpy's K[k];
-    after the last stored step the converged gain is reused (P stays at its fixed point, to rtol). If
-    the recursion has not converged within ``max_schedule`` steps (slow tunings: roughly
-    Δt q / r < 1e-3), the filter runs filterpy ``predict()``/``update()`` online on the data (filterpy's
-    speed, ~25 µs) and switches to the cached gain as soon as the same convergence test passes. Either
-    way every step is eq. 14-17. ``max_schedule`` bounds the set-up time (about 30 µs per step, i.e.
-    ~15 ms at the default 500; the default tuning converges in 19 steps at 100 Hz, 55 at 1 kHz).
+    ``M[k] = [I - K[k] H, K[k] S]`` (n x (n + 21), S selecting z̄ from the stacked contributions). Step
+    k then is one matrix-vector product ``x̂ = M[k] @ [x̂; C]``, which is exactly eq. 16 with filterpy's
+    K[k] (per_cuff: one more, Γ̂ = H^T x̂); after the last stored step the converged gain is reused (P
+    stays at its fixed point, to rtol). If the recursion has not converged within ``max_schedule``
+    steps (slow tunings: roughly Δt q / r < 1e-3), the filter runs filterpy ``predict()``/``update()``
+    online on the data (filterpy's speed, ~25 µs) and switches to the cached gain as soon as the same
+    convergence test passes. Either way every step is eq. 14-17. ``max_schedule`` bounds the set-up
+    time (about 30 µs per step, i.e. ~15 ms at the default 500; the default tuning converges in 19
+    steps at 100 Hz, 55 at 1 kHz).
     """
 
     def __init__(self, q: Any, r_upper: Any, r_forearm: Any, r_handle: Any, dt: float, *,
-                 rtol: float = 1e-15, max_schedule: int = 500):
+                 model: str = "paper", rtol: float = 1e-15, max_schedule: int = 500):
         if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0.0):
             raise ConfigError(f"loop.rate_hz: the time step must be a finite number > 0 s, got {dt!r}")
         if not (0.0 < rtol < 1e-3) or max_schedule < 1:
             raise ValueError(f"rtol must be in (0, 1e-3) and max_schedule >= 1, got {rtol}, {max_schedule}")
+        if model not in KALMAN_MODELS:
+            raise ConfigError(f"estimator.kalman.model: {model!r} is not one of {list(KALMAN_MODELS)}")
+        self.model: str = model
         self._rtol, self._max_schedule = float(rtol), int(max_schedule)
-        self._kf = FilterpyRecursion(dim_x=N_JOINTS, dim_z=N_MEAS)
-        self._kf.F = np.eye(N_JOINTS)
-        self._kf.H = H_MEAS.copy()
-        nx = N_JOINTS + len(SENSORS) * N_JOINTS
-        self._v = np.zeros(nx)  # [Γ̂ (7); stacked contributions (21)]
-        self._c = self._v[N_JOINTS:].reshape(len(SENSORS), N_JOINTS)  # view into _v
-        self._x = self._v[:N_JOINTS]  # view into _v: the state Γ̂
-        self._xn = np.zeros(N_JOINTS)
+        self._nx = nx = N_JOINTS if model == "paper" else N_MEAS
+        self._H = H_MEAS.copy() if model == "paper" else np.eye(N_MEAS)
+        #: Γ̂ = _G @ x̂ (per_cuff), None when the state is Γ̂ itself (paper)
+        self._G: np.ndarray | None = None if model == "paper" else np.ascontiguousarray(H_MEAS.T)
+        self._kf = FilterpyRecursion(dim_x=nx, dim_z=N_MEAS)
+        self._kf.F = np.eye(nx)
+        self._kf.H = self._H.copy()
+        self._v = np.zeros(nx + len(SENSORS) * N_JOINTS)  # [x̂ (n); stacked contributions (21)]
+        self._c = self._v[nx:].reshape(len(SENSORS), N_JOINTS)  # view into _v
+        self._x = self._v[:nx]  # view into _v: the state x̂
+        self._xn = np.zeros(nx)
         self._set_params(q, r_upper, r_forearm, r_handle, dt)
         self._P0 = self.dt * np.diag(self._q)
         self._initial: _Schedule | None = self._schedule_from(self._P0)  # reused by reset() while the noise model holds
@@ -240,7 +260,19 @@ class KalmanEstimator:
 
     # -- configuration
     def _set_params(self, q: Any, r_upper: Any, r_forearm: Any, r_handle: Any, dt: float) -> None:
-        self._q = _vector("estimator.kalman.q", q, N_JOINTS, positive=True)
+        if self.model == "paper":
+            self._q = _vector("estimator.kalman.q", q, N_JOINTS, positive=True)
+        else:
+            qa = np.asarray(q, dtype=np.float64)
+            if qa.shape != (N_MEAS,):
+                raise ConfigError(f"estimator.kalman.q_upper/q_forearm/q_handle: expected {N_MEAS} values "
+                                  f"(3 + 5 + 7) in all, got shape {qa.shape}")
+            parts, i = [], 0
+            for s in SENSORS:
+                n = SENSOR_REACH[s]
+                parts.append(_vector(f"estimator.kalman.q_{s}", qa[i:i + n], n, positive=True))
+                i += n
+            self._q = np.concatenate(parts)
         r = [_vector(f"estimator.kalman.r_{s}", v, SENSOR_REACH[s], positive=True)
              for s, v in zip(SENSORS, (r_upper, r_forearm, r_handle), strict=True)]
         self._r = np.concatenate(r)
@@ -248,12 +280,16 @@ class KalmanEstimator:
         self._kf.Q = self.dt * np.diag(self._q)
         self._kf.R = np.diag(self._r)
 
+    def _gain_matrix(self, K: np.ndarray) -> np.ndarray:
+        """M = [I - K H, K S] (n, n + 21) of eq. 16 on [x̂; C]."""
+        return np.hstack((np.eye(self._nx) - K @ self._H, K @ _SELECT))
+
     def _schedule_from(self, P_start: np.ndarray) -> _Schedule:
         """Run filterpy's covariance recursion from posterior ``P_start``.
 
-        Returns (M[k] (n, 7, 28), Pm[k] (n, 7, 7), converged, P_start, P_end)."""
+        Returns (M[k] (n, nx, nx + 21), Pm[k] (n, nx, nx), converged, P_start, P_end)."""
         kf = self._kf
-        kf.x = np.zeros((N_JOINTS, 1))
+        kf.x = np.zeros((self._nx, 1))
         kf.P = P_start.copy()
         z0 = np.zeros(N_MEAS)
         Ms, Ps = [], []
@@ -262,17 +298,16 @@ class KalmanEstimator:
         for _ in range(self._max_schedule):
             kf.predict()
             kf.update(z0)  # x stays 0; K and P do not depend on z
-            K = kf.K
-            Ms.append(np.hstack((np.eye(N_JOINTS) - K @ H_MEAS, K @ _SELECT)))
+            Ms.append(self._gain_matrix(kf.K))
             Ps.append(kf.P.copy())
             if np.max(np.abs(kf.P - prev)) <= self._rtol * np.max(np.abs(kf.P)):
                 converged = True
                 break
             prev = Ps[-1]
         if not converged:
-            log.info("Kalman covariance not converged within %d precomputed steps (q=%s, r=%s, dt=%g): "
-                     "filterpy runs online until it is", self._max_schedule, self._q.tolist(), self._r.tolist(),
-                     self.dt)
+            log.info("Kalman covariance not converged within %d precomputed steps (model=%s, q=%s, r=%s, dt=%g): "
+                     "filterpy runs online until it is", self._max_schedule, self.model, self._q.tolist(),
+                     self._r.tolist(), self.dt)
         return np.stack(Ms), np.stack(Ps), converged, P_start.copy(), kf.P.copy()
 
     def _load(self, schedule: _Schedule) -> None:
@@ -284,8 +319,8 @@ class KalmanEstimator:
         self._ss: tuple[np.ndarray, np.ndarray] | None = (self._M[-1], self._Ps[-1]) if converged else None
 
     def set_noise(self, q: Any, r_upper: Any, r_forearm: Any, r_handle: Any, dt: float) -> None:
-        """New Q, R or Δt, bumplessly: Γ̂ and the current posterior P are kept, and the recursion
-        (eq. 14-17) continues from that P with the new noise model."""
+        """New Q, R or Δt (of this filter's model), bumplessly: x̂ and the current posterior P are kept,
+        and the recursion (eq. 14-17) continues from that P with the new noise model."""
         P_now = self.P
         self._set_params(q, r_upper, r_forearm, r_handle, dt)
         self._P0 = self.dt * np.diag(self._q)
@@ -293,23 +328,27 @@ class KalmanEstimator:
         self._load(self._schedule_from(P_now))
 
     def reset(self, gamma0: Any | None = None) -> None:
-        """Back to eq. 13: Pm[0] = Δt Q and Γ̂[0] = 0 (or ``gamma0`` (7,) N·m, e.g. a scheme-A estimate)."""
+        """Back to eq. 13: Pm[0] = Δt Q and x̂[0] = 0 (or ``gamma0``: the state, (7,) N·m for the paper
+        model, e.g. a scheme-A estimate; (15,) per-cuff contributions for per_cuff)."""
         if self._initial is None:
             self._initial = self._schedule_from(self._P0)
         self._load(self._initial)
-        self._x[:] = 0.0 if gamma0 is None else _vector("gamma0", gamma0, N_JOINTS)
+        self._x[:] = 0.0 if gamma0 is None else _vector("gamma0", gamma0, self._nx)
 
     # -- state
     @property
     def x(self) -> np.ndarray:
-        """Γ̂ (7,) N·m, a copy."""
+        """The state x̂, a copy: Γ̂ (7,) N·m (paper), the per-cuff contributions (15,) N·m (per_cuff)."""
         return self._x.copy()
 
-    gamma = x
+    @property
+    def gamma(self) -> np.ndarray:
+        """Γ̂ (7,) N·m after the last step, a new array (paper: = :attr:`x`)."""
+        return self._x.copy() if self._G is None else self._G.dot(self._x)
 
     @property
     def P(self) -> np.ndarray:
-        """Posterior covariance Pm (7, 7) in (N·m)^2 after the last step (at load: Δt Q after a reset,
+        """Posterior covariance Pm (n, n) in (N·m)^2 after the last step (at load: Δt Q after a reset,
         the carried-over posterior after :meth:`set_noise`). A copy."""
         k = self._k
         if k == 0:
@@ -320,7 +359,7 @@ class KalmanEstimator:
 
     @property
     def K(self) -> np.ndarray:
-        """Kalman gain (7, 15) used by the last step (of the next step before the first)."""
+        """Kalman gain (n, 15) used by the last step (of the next step before the first)."""
         k = self._k
         if k > self._n:
             M = self._ss[0] if self._ss is not None else None
@@ -328,7 +367,7 @@ class KalmanEstimator:
                 return self._kf.K.copy()
         else:
             M = self._M[min(max(k - 1, 0), self._n - 1)]
-        return M[:, N_JOINTS:] @ _SELECT.T
+        return M[:, self._nx:] @ _SELECT.T
 
     @property
     def converged(self) -> bool:
@@ -354,13 +393,12 @@ class KalmanEstimator:
         """filterpy predict()+update() on this cycle's data; caches the gain once P has converged."""
         kf = self._kf
         P_prev = kf.P
-        kf.x = self._x.reshape(N_JOINTS, 1).copy()
+        kf.x = self._x.reshape(self._nx, 1).copy()
         kf.predict()
         kf.update(self._c.ravel()[MEAS_INDEX])
         self._xn[:] = kf.x[:, 0]
         if np.max(np.abs(kf.P - P_prev)) <= self._rtol * np.max(np.abs(kf.P)):
-            K = kf.K
-            self._ss = (np.hstack((np.eye(N_JOINTS) - K @ H_MEAS, K @ _SELECT)), kf.P.copy())
+            self._ss = (self._gain_matrix(kf.K), kf.P.copy())
             log.info("Kalman covariance converged online after %d steps: gain cached", self._k + 1)
 
     # -- step
@@ -392,7 +430,7 @@ class KalmanEstimator:
             x = self._xn.copy()
         self._x[:] = x
         self._k = k + 1
-        return x
+        return x if self._G is None else self._G.dot(x)
 
 
 # ----------------------------------------------------------------------------------------- comfort
@@ -432,6 +470,22 @@ def _check_scheme(scheme: Any, key: str = "estimator.scheme") -> str:
     return scheme
 
 
+def kalman_args(cfg: Any) -> tuple[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]]:
+    """(``estimator.kalman.model``, (q, r_upper, r_forearm, r_handle, Δt)) of an arm config: q is
+    ``estimator.kalman.q`` (7) for the paper model, [q_upper; q_forearm; q_handle] (15) for per_cuff."""
+    model = cfg["estimator.kalman.model"]
+    q = (cfg["estimator.kalman.q"] if model == "paper"
+         else np.concatenate([cfg[f"estimator.kalman.q_{s}"] for s in SENSORS]))
+    return model, (q, cfg["estimator.kalman.r_upper"], cfg["estimator.kalman.r_forearm"],
+                   cfg["estimator.kalman.r_handle"], cfg.dt)
+
+
+def kalman_from_config(cfg: Any) -> KalmanEstimator:
+    """Scheme B's filter of the config's ``estimator.kalman.*`` (model and noise), from eq. 13."""
+    model, args = kalman_args(cfg)
+    return KalmanEstimator(*args, model=model)
+
+
 class Estimator:
     """One arm's estimator: the model's sensor Jacobians at the sample's pose, the per-sensor
     contributions, Γ̂ of the configured scheme and the comfort level, as a :class:`TorqueEstimate`.
@@ -451,17 +505,12 @@ class Estimator:
         self.arm: str = cfg.arm
         self._model = model
         self.hyper = HyperGainEstimator(cfg["estimator.hyper_gains.alpha"])
-        self.kalman = KalmanEstimator(*self._kalman_args(cfg))
+        self.kalman = kalman_from_config(cfg)
         self._C = self.kalman.input_buffer  # contributions are computed where scheme B reads them
         self._comfort = _Comfort(cfg["comfort.tau_max_pos"], cfg["comfort.tau_max_neg"])
         self.scheme: str = _check_scheme(cfg["estimator.scheme"])
         self.cfg = cfg
         self._pin = _pinocchio_frames(model)
-
-    @staticmethod
-    def _kalman_args(cfg: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
-        return (cfg["estimator.kalman.q"], cfg["estimator.kalman.r_upper"], cfg["estimator.kalman.r_forearm"],
-                cfg["estimator.kalman.r_handle"], cfg.dt)
 
     def set_scheme(self, scheme: str) -> None:
         """Publish scheme ``"A"`` or ``"B"`` from the next sample on (both keep running)."""
@@ -472,14 +521,21 @@ class Estimator:
 
     def apply_config(self, cfg: Any) -> None:
         """Adopt a new (validated) config without resetting state needlessly: the Kalman filter keeps
-        Γ̂ and P and only re-runs its covariance schedule when q, r or Δt changed."""
+        Γ̂ and P and only re-runs its covariance schedule when q, r or Δt changed; a change of
+        ``estimator.kalman.model`` (another state) starts a new filter from eq. 13."""
         if cfg.arm != self.arm:
             raise ConfigError(f"config of arm {cfg.arm!r} given to the {self.arm} estimator")
         scheme = _check_scheme(cfg["estimator.scheme"])
         self.hyper.set_alpha(cfg["estimator.hyper_gains.alpha"])
         comfort = _Comfort(cfg["comfort.tau_max_pos"], cfg["comfort.tau_max_neg"])
-        new, old = self._kalman_args(cfg), self._kalman_args(self.cfg)
-        if any(not np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(new, old, strict=True)):
+        model, new = kalman_args(cfg)
+        if model != self.kalman.model:  # another state: a new filter from eq. 13
+            log.info("%s arm: scheme B model %s -> %s (filter reset)", self.arm, self.kalman.model, model)
+            kalman = kalman_from_config(cfg)
+            kalman.input_buffer[:] = self._C
+            self.kalman, self._C = kalman, kalman.input_buffer
+        elif any(not np.array_equal(np.asarray(a), np.asarray(b))
+                 for a, b in zip(new, kalman_args(self.cfg)[1], strict=True)):
             self.kalman.set_noise(*new)
         self._comfort = comfort
         self.set_scheme(scheme)
