@@ -144,3 +144,82 @@ def test_cli_too_short(tmp_path, capsys):
 def test_cli_missing_file(tmp_path, capsys):
     rc, _, err = _run(capsys, str(tmp_path / "missing.mcap"))
     assert rc == 2 and "missing.mcap" in err
+
+
+# ------------------------------------------------------------------------------------------ per_cuff
+def test_per_cuff_recovers_q_and_r_of_15_random_walks():
+    from services.tune.kalman import tune_per_cuff
+
+    rng = np.random.default_rng(12)
+    # per-step signal variance at most the noise (Δt q / r <= 1), as in a recording (0.02-1)
+    r = rng.uniform(1e-3, 5e-3, N_MEAS)
+    q = r / DT * rng.uniform(0.05, 1.0, N_MEAS)
+    n = 9000
+    x = np.cumsum(np.sqrt(DT * q) * rng.standard_normal((n, N_MEAS)), axis=0)
+    z = x + np.sqrt(r) * rng.standard_normal((n, N_MEAS))
+    t = tune_per_cuff([z[:4500], z[4500:]], DT, np.full(N_MEAS, 400.0), np.full(N_MEAS, 4.0))
+    assert t.model == "per_cuff" and t.q.shape == (N_MEAS,)
+    # the sensor-noise fit assumes a smooth signal; a random walk's white increments bias it up a little
+    assert np.all(np.abs(t.r / r - 1) < 0.25), t.r / r
+    assert np.all(np.abs(t.q / q - 1) < 0.35), t.q / q
+    # the model is right here: the tuned filter is consistent and its channels uncorrelated
+    assert t.after.consistent and t.after.nis_inside >= 0.9 and abs(t.after.nis_mean_per_dof - 1) < 0.03
+    assert t.after.max_abs_cross_corr < 0.1 and t.after.nis_inside_channel > 0.9
+    assert not t.before.consistent
+    again = tune_per_cuff([z[:4500].copy(), z[4500:].copy()], DT, np.full(N_MEAS, 400.0), np.full(N_MEAS, 4.0))
+    assert np.array_equal(again.q, t.q) and again.toml() == t.toml()
+
+
+def test_per_cuff_snippet_loads_as_config():
+    from exo_ul8.config import parse_config
+    from services.estimator.core import kalman_args
+    from services.tune.kalman import tune_per_cuff
+
+    rng = np.random.default_rng(2)
+    z = np.cumsum(0.01 * rng.standard_normal((2500, N_MEAS)), axis=0) + 0.05 * rng.standard_normal((2500, N_MEAS))
+    t = tune_per_cuff([z], DT, np.full(N_MEAS, 400.0), np.full(N_MEAS, 4.0))
+    import tomllib
+
+    cfg = parse_config(tomllib.loads(t.toml()), "snippet").arm("right")
+    model, (q, r_u, r_f, r_h, _dt) = kalman_args(cfg)
+    assert model == "per_cuff"
+    np.testing.assert_allclose(q, t.q, rtol=1e-5)
+    np.testing.assert_allclose(np.concatenate((r_u, r_f, r_h)), t.r, rtol=1e-5)
+    paper = parse_config(tomllib.loads(tune_kalman([z], DT, np.full(7, 400.0), np.full(N_MEAS, 4.0)).toml()),
+                         "snippet").arm("right")
+    assert paper["estimator.kalman.model"] == "paper"
+
+
+def test_cli_per_cuff_recovers_the_injected_noise_and_writes_a_loadable_snippet(tmp_path, capsys):
+    import tomllib
+
+    from exo_ul8.config import parse_config
+
+    rec = tmp_path / "rec.mcap"
+    _recording(rec, 24.0)
+    out_toml = tmp_path / "pc.toml"
+    rc, out, err = _run(capsys, str(rec), "--model", "per_cuff", "--json", "--out", str(out_toml))
+    assert rc == 0, err
+    d = json.loads(out)
+    assert d["model"] == "per_cuff" and set(d["q"]) == {"upper", "forearm", "handle"}
+    ratio = np.array(d["r_sensor_over_injected"])
+    assert np.all(np.abs(ratio - 1) < 0.25), ratio
+    cfg = parse_config(tomllib.loads(out_toml.read_text()), str(out_toml)).arm("right")
+    assert cfg["estimator.kalman.model"] == "per_cuff"
+    np.testing.assert_allclose(cfg["estimator.kalman.q_handle"], d["q"]["handle"], rtol=1e-5)
+
+
+def test_cli_paper_model_says_when_it_does_not_fit(tmp_path, capsys):
+    rec = tmp_path / "rec.mcap"
+    _recording(rec, 24.0)
+    rc, _out, err = _run(capsys, str(rec))
+    assert rc == 0, err
+    assert "does not fit" in err and "--model per_cuff" in err
+
+
+def test_cli_rejects_an_unknown_model(tmp_path, capsys):
+    rec = tmp_path / "rec.mcap"
+    _recording(rec, 1.0)
+    with pytest.raises(SystemExit) as e:
+        exo_main(["tune", "kalman", str(rec), "--model", "cuffs"])
+    assert e.value.code == 2 and "per_cuff" in capsys.readouterr().err
