@@ -209,6 +209,34 @@ def test_a_change_acts_from_the_next_cycle_without_a_jump(stack, what):
         torques.sub.undeclare()
 
 
+def test_a_live_change_of_scheme_b_model_keeps_the_arm_armed(stack):
+    """estimator.kalman.model paper -> per_cuff -> paper while scheme B is published and the arm moves:
+    the estimator starts a new filter (no new run), every cycle stays in admittance, a torque is
+    published for every seq, and the reference follows exactly those torques."""
+    _st, io, s = stack
+    torques = Torques(s)
+    before = query_config(s, ARM, "estimator")["estimator"]
+    try:
+        cfg0 = live_arm_config(s)
+        run = arm(io)
+        query_config(s, ARM, "estimator", {"estimator.scheme": "B"})
+        run.play(io, 30)
+        for model in ("per_cuff", "paper"):
+            new = query_config(s, ARM, "estimator", {"estimator.kalman.model": model})
+            assert new["estimator"]["kalman"]["model"] == model
+            run.play(io, 30)  # asserts admittance (armed) every cycle
+        seqs = [seq for seq, _q, _r in run.cycles]
+        got = torques.get(seqs)
+        assert all(np.isfinite(got[q].gamma).all() for q in seqs)
+        expected = predict(cfg0, run, torques)
+        for i, (seq, _q, ref) in enumerate(run.cycles):
+            np.testing.assert_allclose(ref.q_ref, expected[i][0], **EXACT, err_msg=f"q_ref of seq {seq}")
+    finally:
+        torques.sub.undeclare()
+        query_config(s, ARM, "estimator", {"estimator.scheme": before["scheme"],
+                                           "estimator.kalman.model": before["kalman"]["model"]})
+
+
 def raw_change(session: zenoh.Session, service: str, payload: bytes) -> dict:
     replies = [r.ok for r in session.get(keys.config_set(ARM, service), payload=payload, timeout=5.0)
                if r.ok is not None]
@@ -243,6 +271,8 @@ def test_invalid_changes_are_refused_naming_the_key_and_change_nothing(stack):
             ("reference", packed({"estimator.scheme": "B"}), "estimator.scheme"),  # another service's key
             ("estimator", packed({"reference.pd.kp": kp}), "reference.pd.kp"),  # another service's key
             ("estimator", packed({"estimator.kalman.q": [-1.0] * 7}), "estimator.kalman.q"),  # out of range
+            ("estimator", packed({"estimator.kalman.model": "cuffs"}), "estimator.kalman.model"),  # not a choice
+            ("estimator", packed({"estimator.kalman.q_handle": [1.0] * 6}), "estimator.kalman.q_handle"),  # length
             # atomic: a valid key beside an invalid one is not applied either
             ("reference", packed({"reference.pd.filter_hz": 2.0, "reference.pd.kd": [-1.0] * 7}), "reference.pd.kd"),
             ("reference", packed({"limits.q_max": below.tolist()}), "limits.q_max"),  # the reference is outside
