@@ -253,6 +253,7 @@ class KalmanEstimator:
         self._c = self._v[nx:].reshape(len(SENSORS), N_JOINTS)  # view into _v
         self._x = self._v[:nx]  # view into _v: the state x̂
         self._xn = np.zeros(nx)
+        self._g = np.zeros(N_JOINTS)  # per_cuff: Γ̂ of the last step
         self._set_params(q, r_upper, r_forearm, r_handle, dt)
         self._P0 = self.dt * np.diag(self._q)
         self._initial: _Schedule | None = self._schedule_from(self._P0)  # reused by reset() while the noise model holds
@@ -281,13 +282,15 @@ class KalmanEstimator:
         self._kf.R = np.diag(self._r)
 
     def _gain_matrix(self, K: np.ndarray) -> np.ndarray:
-        """M = [I - K H, K S] (n, n + 21) of eq. 16 on [x̂; C]."""
-        return np.hstack((np.eye(self._nx) - K @ self._H, K @ _SELECT))
+        """M = [I - K H, K S] (n, n + 21) of eq. 16 on [x̂; C]; per_cuff: [M; G M] (15 + 7 rows), so one
+        product gives the new state and Γ̂ = G x̂ together."""
+        M = np.hstack((np.eye(self._nx) - K @ self._H, K @ _SELECT))
+        return M if self._G is None else np.vstack((M, self._G @ M))
 
     def _schedule_from(self, P_start: np.ndarray) -> _Schedule:
         """Run filterpy's covariance recursion from posterior ``P_start``.
 
-        Returns (M[k] (n, nx, nx + 21), Pm[k] (n, nx, nx), converged, P_start, P_end)."""
+        Returns (M[k] (n, nx (+ 7 per_cuff), nx + 21), Pm[k] (n, nx, nx), converged, P_start, P_end)."""
         kf = self._kf
         kf.x = np.zeros((self._nx, 1))
         kf.P = P_start.copy()
@@ -334,6 +337,8 @@ class KalmanEstimator:
             self._initial = self._schedule_from(self._P0)
         self._load(self._initial)
         self._x[:] = 0.0 if gamma0 is None else _vector("gamma0", gamma0, self._nx)
+        if self._G is not None:
+            self._g[:] = self._G.dot(self._x)
 
     # -- state
     @property
@@ -344,7 +349,7 @@ class KalmanEstimator:
     @property
     def gamma(self) -> np.ndarray:
         """Γ̂ (7,) N·m after the last step, a new array (paper: = :attr:`x`)."""
-        return self._x.copy() if self._G is None else self._G.dot(self._x)
+        return self._x.copy() if self._G is None else self._g.copy()
 
     @property
     def P(self) -> np.ndarray:
@@ -367,7 +372,7 @@ class KalmanEstimator:
                 return self._kf.K.copy()
         else:
             M = self._M[min(max(k - 1, 0), self._n - 1)]
-        return M[:, self._nx:] @ _SELECT.T
+        return M[: self._nx, self._nx:] @ _SELECT.T
 
     @property
     def converged(self) -> bool:
@@ -427,10 +432,15 @@ class KalmanEstimator:
             x = self._ss[0].dot(self._v)
         else:
             self._online_step()
-            x = self._xn.copy()
-        self._x[:] = x
+            x = self._xn.copy() if self._G is None else np.concatenate((self._xn, self._G.dot(self._xn)))
         self._k = k + 1
-        return x if self._G is None else self._G.dot(x)
+        if self._G is None:
+            self._x[:] = x
+            return x
+        nx = self._nx
+        self._x[:] = x[:nx]
+        self._g[:] = x[nx:]
+        return x[nx:]  # Γ̂ = G x̂, a view of this step's new array
 
 
 # ----------------------------------------------------------------------------------------- comfort

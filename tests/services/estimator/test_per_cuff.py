@@ -173,3 +173,17 @@ def test_per_cuff_reset_and_set_noise():
     np.testing.assert_allclose(kf.P, 0.01 * np.diag(q * 2))
     kf.reset(np.arange(15.0))
     np.testing.assert_array_equal(kf.gamma, H_MEAS.T @ np.arange(15.0))
+
+
+def test_per_cuff_estimates_do_not_alias_internal_buffers():
+    rng = np.random.default_rng(10)
+    cfg = load_config(None).arm("right").with_changes({"estimator.scheme": "B", "estimator.kalman.model": "per_cuff"})
+    est = Estimator(cfg, FakeModel())
+    first = est.step(_sample(rng, 0))
+    kept = first.gamma.copy()
+    for k in range(1, 30):  # through the schedule into the cached gain
+        est.step(_sample(rng, k))
+    np.testing.assert_array_equal(first.gamma, kept)
+    g = est.kalman.step(np.ones((3, 7)))
+    g[:] = 1e9
+    assert np.all(est.kalman.gamma < 1e9)
