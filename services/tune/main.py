@@ -4,9 +4,8 @@
     exo tune hyper [--subjects S1,S2] [--holdout S3] [--out FILE.toml] [--seed N] [--state FILE]
 
 ``kalman`` identifies scheme B's Q and R from a recording by autocovariance least squares
-(:mod:`services.tune.kalman`), for the paper's model or the opt-in per_cuff model; ``hyper`` fits
-scheme A's hyper gains in the in-process closed loop on the simulated subjects
-(:mod:`services.tune.hyper`). See docs/tuning.md.
+(:mod:`services.tune.kalman`); ``hyper`` fits scheme A's hyper gains in the in-process closed loop on
+the simulated subjects (:mod:`services.tune.hyper`). See docs/tuning.md.
 """
 
 from __future__ import annotations
