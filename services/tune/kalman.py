@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import brentq
 from scipy.signal import lfilter
-from scipy.special import gammaincinv
+from scipy.special import gammainc, gammaincinv
 
 from exo_ul8.errors import ExoError
 from services.estimator.core import H_MEAS, KALMAN_MODELS, N_MEAS, SENSOR_REACH
@@ -102,6 +102,10 @@ class FilterCheck:
     #: mean NIS / dof over the third of the windows with the least / the most change of the data
     nis_rest: float = float("nan")
     nis_moving: float = float("nan")
+    #: the fraction of windows inside the bounds if the innovations were white, Gaussian, of the variance
+    #: the filter assumes per channel and cross-correlated as measured: the ceiling the measured
+    #: cross-correlation alone sets (1 - 0.05 when uncorrelated)
+    nis_ceiling: float = float("nan")
 
     @property
     def consistent(self) -> bool:
@@ -284,14 +288,22 @@ def check_filter(z_segments: Sequence[np.ndarray], q: np.ndarray, r: np.ndarray,
         order = np.argsort(np.array(act_w), kind="stable")
         third = nw.size // 3
         rest, moving = float(nw[order[:third]].mean() / dof), float(nw[order[-third:]].mean() / dof)
+    ceiling = float("nan")
     if n_cross:
         cc = cross / n_cross
         d = np.sqrt(np.diag(cc))
         cc = cc / np.outer(d, d)
         max_cc = float(np.max(np.abs(cc - np.diag(np.diag(cc)))))
+        # NIS of a window = sum of win i.i.d. u^T A u, u ~ N(0, cc), A = D^1/2 S^-1 D^1/2 (D = diag S):
+        # mean win tr(A cc), variance 2 win tr((A cc)^2); a moment-matched gamma gives the fraction inside
+        A = sd[:, None] * Sinv * sd[None, :]
+        Ac = A @ cc
+        mean_w, var_w = win * float(np.trace(Ac)), 2.0 * win * float(np.trace(Ac @ Ac))
+        shape, scale = mean_w * mean_w / var_w, var_w / mean_w
+        ceiling = float(gammainc(shape, hi / scale) - gammainc(shape, lo / scale))
     return FilterCheck(float(np.mean((nw >= lo) & (nw <= hi))) if nw.size else float("nan"), mean, int(nw.size),
                        inside_ac / total_ac if total_ac else float("nan"), max_ac,
-                       inside_ch / total_ch if total_ch else float("nan"), max_cc, rest, moving)
+                       inside_ch / total_ch if total_ch else float("nan"), max_cc, rest, moving, ceiling)
 
 
 def _usable_segments(z_segments: Sequence[np.ndarray], dt: float) -> list[np.ndarray]:

@@ -80,12 +80,13 @@ def print_kalman(t: KalmanTuning, injected: np.ndarray | None, console: Console)
     console.print(tq)
     tc = Table(title=f"filter check ({t.model}) on {t.duration_s:.1f} s ({t.n_segments} segments), 1 s windows")
     for c in ("", "NIS windows inside 95 %", "mean NIS / dof", "rest / moving", "per-channel NIS inside",
-              "max |cross-corr|", "autocorr inside 95 %", "max |autocorr|"):
+              "max |cross-corr|", "ceiling of cross-corr", "autocorr inside 95 %", "max |autocorr|"):
         tc.add_column(c, justify="right")
     for name, c in (("before", t.before), ("after", t.after)):
         tc.add_row(name, f"{c.nis_inside:.3f} of {c.n_windows}", f"{c.nis_mean_per_dof:.4g}",
                    f"{c.nis_rest:.3f} / {c.nis_moving:.3f}", f"{c.nis_inside_channel:.3f}",
-                   f"{c.max_abs_cross_corr:.2f}", f"{c.white_inside:.3f}", f"{c.max_abs_autocorr:.3f}")
+                   f"{c.max_abs_cross_corr:.2f}", f"{c.nis_ceiling:.3f}", f"{c.white_inside:.3f}",
+                   f"{c.max_abs_autocorr:.3f}")
     console.print(tc)
     if not t.after.consistent:
         if t.model == "paper":
@@ -95,9 +96,12 @@ def print_kalman(t: KalmanTuning, injected: np.ndarray | None, console: Console)
                           "(docs/tuning.md)", soft_wrap=True)
         else:
             console.print(f"NIS inside its 95 % bounds in {t.after.nis_inside:.0%} of the 1 s windows (goal >= "
-                          f"{NIS_GOAL:.0%}); per channel {t.after.nis_inside_channel:.0%}; the channels' innovations "
-                          f"are correlated up to {t.after.max_abs_cross_corr:.2f} (the same sensor's noise in several "
-                          "joints), which a diagonal R cannot express (docs/tuning.md)", soft_wrap=True)
+                          f"{NIS_GOAL:.0%}); per channel {t.after.nis_inside_channel:.0%}, rest / moving NIS per dof "
+                          f"{t.after.nis_rest:.2f} / {t.after.nis_moving:.2f} (a random walk's q is one number for "
+                          f"both); the channels' innovations are correlated up to {t.after.max_abs_cross_corr:.2f} "
+                          "(the same sensor's noise in several joints), which a diagonal R cannot express and which "
+                          f"alone caps the windows inside at {t.after.nis_ceiling:.0%} (docs/tuning.md)",
+                          soft_wrap=True)
 
 
 def run_kalman(args: argparse.Namespace) -> int:

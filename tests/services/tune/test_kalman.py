@@ -165,9 +165,24 @@ def test_per_cuff_recovers_q_and_r_of_15_random_walks():
     # the model is right here: the tuned filter is consistent and its channels uncorrelated
     assert t.after.consistent and t.after.nis_inside >= 0.9 and abs(t.after.nis_mean_per_dof - 1) < 0.03
     assert t.after.max_abs_cross_corr < 0.1 and t.after.nis_inside_channel > 0.9
+    assert abs(t.after.nis_ceiling - 0.95) < 0.02  # uncorrelated channels: only the 5 % of the test itself
     assert not t.before.consistent
     again = tune_per_cuff([z[:4500].copy(), z[4500:].copy()], DT, np.full(N_MEAS, 400.0), np.full(N_MEAS, 4.0))
     assert np.array_equal(again.q, t.q) and again.toml() == t.toml()
+
+
+def test_nis_ceiling_of_correlated_channels():
+    """Channels sharing one noise source: each is consistent on its own, the 15-channel NIS sum is not,
+    and the ceiling the cross-correlation sets is below 90 %."""
+    from services.tune.kalman import check_filter
+
+    rng = np.random.default_rng(4)
+    n = 6000
+    common = rng.standard_normal((n, 1))
+    noise = 0.05 * (0.8 * common + 0.6 * rng.standard_normal((n, N_MEAS)))
+    c = check_filter([noise], np.full(N_MEAS, 1e-6), np.full(N_MEAS, 0.05 ** 2), DT, "per_cuff")
+    assert c.max_abs_cross_corr > 0.5 and c.nis_inside_channel > 0.85
+    assert c.nis_ceiling < 0.7 and c.nis_inside < 0.7 and abs(c.nis_inside - c.nis_ceiling) < 0.15
 
 
 def test_per_cuff_snippet_loads_as_config():
