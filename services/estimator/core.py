@@ -223,13 +223,13 @@ class KalmanEstimator:
     (relative, max-abs) or for at most ``max_schedule`` steps; the gains K[k] it produced are stored as
     ``M[k] = [I - K[k] H, K[k] S]`` (n x (n + 21), S selecting z̄ from the stacked contributions). Step
     k then is one matrix-vector product ``x̂ = M[k] @ [x̂; C]``, which is exactly eq. 16 with filterpy's
-    K[k] (per_cuff: one more, Γ̂ = H^T x̂); after the last stored step the converged gain is reused (P
-    stays at its fixed point, to rtol). If the recursion has not converged within ``max_schedule``
-    steps (slow tunings: roughly Δt q / r < 1e-3), the filter runs filterpy ``predict()``/``update()``
-    online on the data (filterpy's speed, ~25 µs) and switches to the cached gain as soon as the same
-    convergence test passes. Either way every step is eq. 14-17. ``max_schedule`` bounds the set-up
-    time (about 30 µs per step, i.e. ~15 ms at the default 500; the default tuning converges in 19
-    steps at 100 Hz, 55 at 1 kHz).
+    K[k] (per_cuff: M[k] has 7 more rows G M[k], so the same product gives Γ̂ = H^T x̂); after the
+    last stored step the converged gain is reused (P stays at its fixed point, to rtol). If the
+    recursion has not converged within ``max_schedule`` steps (slow tunings: roughly Δt q / r < 1e-3),
+    the filter runs filterpy ``predict()``/``update()`` online on the data (filterpy's speed, ~25 µs)
+    and switches to the cached gain as soon as the same convergence test passes. Either way every step
+    is eq. 14-17. ``max_schedule`` bounds the set-up time (about 30 µs per step, i.e. ~15 ms at the
+    default 500; the default tuning converges in 19 steps at 100 Hz, 55 at 1 kHz).
     """
 
     def __init__(self, q: Any, r_upper: Any, r_forearm: Any, r_handle: Any, dt: float, *,
