@@ -605,6 +605,9 @@ def _compile_decoder(codec: BinaryV2, cls: type[M]) -> Callable[[dict[str, Any]]
         elif op == "plain" and isinstance(k, Bool):
             lines.append(f"{pre}if {v}.__class__ is not bool: return None")
             args.append(v)
+        elif op == "slist":  # a per-sensor list of another kind: the generic decoder
+            lines.append("    return None")
+            args.append(v)
         else:  # another kind (counters, ...): its own check (it raises DecodeError naming the field)
             env[f"_k{i}"] = k.check
             lines.append(f"    {v} = _k{i}({name!r}, {v})")

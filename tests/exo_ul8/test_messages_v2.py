@@ -259,3 +259,25 @@ def test_compiled_decoder_returns_fresh_writable_float64_arrays():
     assert back.q.flags.writeable and back.q.dtype == np.float64
     assert back.q.base is back.wrench["handle"].base is not None  # one array for the message, as the generic decoder
     assert back.flags == m.flags and back.run == 0
+
+
+def test_compiled_codec_of_a_message_with_other_kinds_falls_back_where_it_must():
+    """A message with kinds the contract does not use today (a per-sensor string, a float, a bool, an
+    optional string) round-trips through the compiled encoder and decoder exactly as through the generic ones."""
+    from exo_ul8.messages import Bool, Float, Message, Str, message, wire
+
+    @message
+    class Probe(Message):
+        names: dict = wire(PerSensor(Str()), "", "per-sensor text")
+        gain: float = wire(Float(), "1", "a gain")
+        on: bool = wire(Bool(), "", "a switch")
+        note: str = wire(Str(), "", "optional text", default="", optional=True)
+
+    c = CODECS[2]
+    m = Probe(arm="right", seq=1, t_ns=2, names={s: s.upper() for s in SENSORS}, gain=0.5, on=True, note="hi")
+    d = c.to_dict(m)
+    assert d == c._to_dict(m)
+    _same(c.from_dict(Probe, d), c._from_dict(Probe, d))
+    _same(Probe.decode(m.encode()), m)
+    m.note = ""  # optional at its default: left out, decodes to it
+    assert "note" not in c.to_dict(m) and Probe.decode(m.encode()).note == ""
