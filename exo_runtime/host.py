@@ -29,7 +29,8 @@ owns everything a service needs once per process, whatever it hosts:
   ends the process with a one-line error, exit 2), opens the session, builds the components, declares
   the liveliness tokens (``exo/alive/{arm}/{service}``) only once every component is wired, starts the
   components' threads, waits for SIGINT/SIGTERM (or a component's fatal failure, exit 1), and closes
-  everything in reverse order.
+  everything in reverse order. With ``EXO_WATCHDOG`` set, :mod:`exo_runtime.watchdog` ends an
+  unhealthy process (stalled: exit 1; a latched fault or a lost router: exit 3) on the host's heartbeat.
 * **Status** per component and arm on ``exo/{arm}/status/{service}``, at 1 Hz and on every change;
   **config queryables** ``exo/{arm}/{service}/config`` (get: effective config; a msgpack map: a
   validated change).
@@ -338,6 +339,8 @@ class Host:
         self._decls: list[Any] = []
         self._tokens: list[Any] = []
         self.failed: list[str] = []  #: components that failed fatally (the process exits 1)
+        #: called after every round of the status thread (the process's heartbeat: exo_runtime.watchdog)
+        self.heartbeat_hooks: list[Callable[[], None]] = []
         self._status_thread = threading.Thread(target=self._status_loop, args=(1.0 / status_hz,),
                                                name="host-status", daemon=True)
         self._status_thread.start()
@@ -642,6 +645,8 @@ class Host:
         while not self._closed.wait(period_s):
             for ch in list(self.components.values()):
                 ch.publish_status()
+            for beat in list(self.heartbeat_hooks):
+                beat()
 
     # ---- shutdown
     def close(self) -> None:
@@ -745,8 +750,11 @@ def _run(classes: Sequence[type[Component]], args: argparse.Namespace, load_conf
     label = "+".join(names)
     setup_logging(args.log_level)
     stop = shutdown_event()
+    from exo_runtime import watchdog  # an unhealthy process exits, so its container restarts it in hold
+
     try:
         dep = load_config(args.config)
+        dog_options = watchdog.options_from_env()
         arms = arms_of(args.arm)
         from exo_runtime import realtime  # real-time options before the session: its threads inherit them
 
@@ -759,6 +767,7 @@ def _run(classes: Sequence[type[Component]], args: argparse.Namespace, load_conf
         return 0
     args.hosted = tuple(names)  # components may skip waiting for peers hosted here
     host = Host(session, stop=stop)
+    dog = None
     try:
         try:
             for c in classes:
@@ -768,10 +777,17 @@ def _run(classes: Sequence[type[Component]], args: argparse.Namespace, load_conf
             log.error("%s: %s", label, e)
             return 2
         host.start()
+        dog = watchdog.start(host, dog_options, label)
         log.info("%s up for %s", label, arms)
         stop.wait()
     finally:
+        if dog is not None:
+            dog.close()
         host.close()
+        if dog is not None:
+            dog.finished()
     failed = host.failed + [ch.service for ch in host.components.values()
                             if ch.component is not None and ch.component.failed]
+    if dog is not None and dog.reason is not None:
+        return watchdog.EXIT_UNHEALTHY
     return 1 if failed else 0
