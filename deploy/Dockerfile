@@ -8,8 +8,8 @@
 # Reproducible: the base image by digest (refresh: `docker buildx imagetools inspect
 # python:3.11-slim-bookworm`), every Python package by version and sha256 (deploy/requirements.lock,
 # pip --require-hashes, wheels only), the project built with the locked setuptools and no index
-# (--no-build-isolation --no-index). What the build still fetches: the digest-pinned base, Debian's
-# current bookworm packages below (apt), the locked wheels (PyPI).
+# (--no-build-isolation --no-index), the Debian packages by exact version. What the build still
+# fetches: the digest-pinned base, the three pinned Debian packages (apt), the locked wheels (PyPI).
 ARG BASE_IMAGE=python:3.11-slim-bookworm@sha256:2333bd330d12de02514770b3585cad313644316047cdee24a7acfdece6de6efb
 FROM ${BASE_IMAGE}
 
@@ -23,8 +23,14 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 # tini as PID 1 (forwards SIGTERM/SIGINT to Python, reaps children); the native libraries the wheels
 # link but do not ship: libgomp1 (OpenMP, pin/coal), libquadmath0 (cmeel-boost). The list is
 # checked against `ldd` of every extension module by tests/deploy/test_image.py.
+# Exact bookworm (amd64) versions: the image gets these or the build fails ("Version ... was not
+# found", e.g. after a Debian point release replaced one; refresh with `apt-cache policy tini libgomp1
+# libquadmath0` in the base image, docs/deploy.md section 4). Their dependencies are fixed by them
+# and the base: libgomp1 and libquadmath0 need gcc-12-base of exactly their version, libc6 is the
+# base's. tests/deploy/test_image.py fails on an unpinned package.
 RUN apt-get update \
-    && apt-get install -y --no-install-recommends tini libgomp1 libquadmath0 \
+    && apt-get install -y --no-install-recommends \
+        tini=0.19.0-1+b3 libgomp1=12.2.0-14+deb12u1 libquadmath0=12.2.0-14+deb12u1 \
     && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /opt/exo

@@ -18,8 +18,8 @@ identity of the access control must present both its password and its certificat
 match the user name AND the certificate's common name). deploy/hardware.env points compose at
 /etc/exo-lab/zenoh; docs/deploy.md, "Credentials", says who must be able to read which file.
 Refuses to overwrite existing files (--force to rotate: then restart the router and every service,
-and hand the new operator and trial files to the consoles). Needs the `cryptography` package
-(installed with the project's dev extra, or `pip install cryptography`).
+and hand the new operator and trial files to the consoles). Needs the `cryptography` package: the
+project's `lab` extra (`pip install '.[lab]'` in a checkout), which is what the exo host installs.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ ROUTER_TEMPLATE = ZENOH_DIR / "router.json5"
 #: names every router certificate carries: its compose service name and the loopback address
 ROUTER_NAMES = ("router", "localhost", "127.0.0.1")
 #: the roles that run one process per arm: with --per-arm each arm's process gets its own identity
-PER_ARM_ROLES = ("sensor_io", "estimator", "reference")
+PER_ARM_ROLES = ("sensor_io", "estimator", "reference", "control")
 ARMS = ("right", "left")
 WRITES = {"put", "declare_queryable", "reply", "liveliness_token"}
 CA_DAYS, LEAF_DAYS = 3650, 825
@@ -258,15 +258,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mtls", action="store_true",
                    help="mutual TLS: every client also presents its role's certificate")
     p.add_argument("--per-arm", action="store_true",
-                   help="one identity per arm for sensor_io, estimator and reference (client-sensor_io-right.json5 "
-                        "...): a leaked credential acts on one arm only; compose: EXO_ARM_IDENTITY_RIGHT=-right, "
-                        "EXO_ARM_IDENTITY_LEFT=-left")
+                   help="one identity per arm for sensor_io, estimator, reference and control "
+                        "(client-control-right.json5 ...): a leaked credential acts on one arm only; compose: "
+                        "EXO_ARM_IDENTITY_RIGHT=-right, EXO_ARM_IDENTITY_LEFT=-left")
     p.add_argument("--force", action="store_true", help="overwrite existing files (rotate everything)")
     args = p.parse_args(argv)
     try:
         import cryptography  # noqa: F401
     except ImportError:
-        print("make_lab_credentials.py needs the cryptography package: pip install cryptography", file=sys.stderr)
+        print("make_lab_credentials.py needs the cryptography package: install the project's lab extra, "
+              "pip install '.[lab]' (in a checkout; or pip install 'cryptography>=41'), then run it again",
+              file=sys.stderr)
         return 2
 
     out: Path = args.out_dir

@@ -28,7 +28,7 @@ SIM_ENV = DEPLOY / ".env"
 HARDWARE_ENV = DEPLOY / "hardware.env"
 
 #: the identities of the lab network (one per service role, plus the operator's tools)
-ROLES = ("sensor_io", "estimator", "reference", "mirror", "recorder", "trial", "operator", "viewer")
+ROLES = ("sensor_io", "estimator", "reference", "control", "mirror", "recorder", "trial", "operator", "viewer")
 #: console script -> the role (and client-<role>.json5) the service must run as
 SCRIPT_ROLE = {
     "exo-sensor-io": "sensor_io",
@@ -39,6 +39,46 @@ SCRIPT_ROLE = {
     "exo-viewer": "viewer",
     "exo": "operator",
 }
+
+
+#: the command of a control container (the composed layout): ``exo run COMPONENT ...``
+CONTROL_COMMAND = ["exo", "run"]
+#: the roles that run one process per arm (make_lab_credentials.py --per-arm splits them)
+PER_ARM_ROLES = ("sensor_io", "estimator", "reference", "control")
+
+
+def role_of(service: dict[str, Any]) -> str:
+    """The identity a compose service runs as: its console script's role, ``control`` for ``exo run``."""
+    argv = service["command"]
+    return "control" if argv[:2] == CONTROL_COMMAND else SCRIPT_ROLE[argv[0]]
+
+
+def hosted(service: dict[str, Any]) -> list[str]:
+    """The service components a compose service's process hosts (the liveliness tokens it declares)."""
+    argv = service["command"]
+    if argv[:2] == CONTROL_COMMAND:
+        names = []
+        for a in argv[2:]:
+            if a.startswith("-"):
+                break
+            names.append(a)
+        return names
+    return [SCRIPT_ROLE[argv[0]]]
+
+
+def jobs(service: dict[str, Any]) -> set[tuple[str, str]]:
+    """(component, arm) of every job a compose service does (a both-arm process: both arms)."""
+    arm = option(service["command"], "--arm")
+    arms = ["right", "left"] if arm == "both" else [arm]
+    return {(c, a) for c in hosted(service) for a in arms}
+
+
+def liveliness_check(test: list[str]) -> list[str]:
+    """The ``exo status --check ...`` part of a service's healthcheck (after the watchdog's heartbeat
+    check ``python -m exo_runtime.watchdog check FILE --``)."""
+    assert test[0] == "CMD", test
+    argv = test[1:]
+    return argv[argv.index("--") + 1:] if "--" in argv else argv
 
 
 def free_port() -> int:

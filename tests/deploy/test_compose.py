@@ -8,19 +8,20 @@ from __future__ import annotations
 import importlib.metadata
 import subprocess
 import sys
-from itertools import combinations
+from itertools import chain, combinations
 from pathlib import Path, PurePosixPath
 
 import pytest
 import zenoh
 
+from exo_runtime import realtime, watchdog
 from exo_ul8.config import load_config
 from tests.deploy.deploy_model import (
     DEPLOY,
     DEV_CREDENTIALS,
+    PER_ARM_ROLES,
     REPO,
     ROUTER_CONFIG,
-    SCRIPT_ROLE,
     ZENOH_DIR,
     Inbox,
     active_services,
@@ -30,16 +31,23 @@ from tests.deploy.deploy_model import (
     free_port,
     hardware_env,
     host_path,
+    hosted,
+    jobs,
+    liveliness_check,
     load_compose,
     mounts,
     open_router,
     option,
     profiles_of,
+    role_of,
     sim_env,
 )
 
 ENVS = {"sim": sim_env(), "hardware": hardware_env()}
-ALL_PROFILES = {"sim", "hardware", "mirror", "tools"}
+ALL_PROFILES = {"sim", "hardware", "composed", "separate", "mirror", "tools", "viewer"}
+#: the jobs of a whole stack (either layout): both arms of the control chain and the recorder
+STACK_JOBS = {(c, a) for c in ("sensor_io", "estimator", "reference", "recorder") for a in ("right", "left")}
+HEARTBEAT_CHECK = ["python", "-m", "exo_runtime.watchdog", "check"]
 
 
 def exo_services(compose: dict) -> dict[str, dict]:
@@ -63,10 +71,13 @@ def hw() -> dict:
 
 def test_compose_parses_with_the_services_of_both_arms(sim):
     services = exo_services(sim)
-    commands = {(s["command"][0], arm_of(s["command"])) for s in services.values()}
-    for script in ("exo-sensor-io", "exo-estimator", "exo-reference"):
-        assert {(script, "right"), (script, "left")} <= commands
-    assert ("exo-mirror", "both") in commands and ("exo-recorder", "both") in commands
+    for layout in ("composed", "separate"):
+        up = active_services(sim, {"sim", layout, "mirror"})
+        done = set(chain(*(jobs(s) for n, s in up.items() if n != "router")))
+        assert STACK_JOBS | {("mirror", "right"), ("mirror", "left")} <= done, layout
+    control = ["exo", "run", "estimator", "reference"]
+    assert {n: s["command"][:4] for n, s in services.items() if n.startswith("control-")} == {
+        "control-right": control, "control-left": control}
     assert "router" in sim["services"]
 
 
@@ -76,7 +87,42 @@ def test_every_command_is_a_console_script_of_pyproject(sim):
         assert svc["command"][0] in scripts, name
         test = svc.get("healthcheck", {}).get("test")
         if test:
-            assert test[0] == "CMD" and test[1] in scripts, name
+            assert liveliness_check(test)[0] in scripts, name
+
+
+def test_every_healthcheck_first_checks_the_watchdogs_heartbeat(sim):
+    """The heartbeat file the healthcheck reads is the one the process's watchdog writes (EXO_WATCHDOG,
+    which parses); the liveliness check runs after it."""
+    for name, svc in exo_services(sim).items():
+        if "healthcheck" not in svc:
+            continue
+        test = svc["healthcheck"]["test"]
+        assert test[1:5] == HEARTBEAT_CHECK and test[6] == "--", name
+        opts = watchdog.parse_options(svc["environment"]["EXO_WATCHDOG"])
+        assert opts.heartbeat_file == test[5] == "/tmp/exo-heartbeat", name
+        assert opts.stall_s > 0 and opts.fault_s > 0 and opts.router_s > 0, name
+    assert "EXO_WATCHDOG" not in sim["services"]["operator"]["environment"]  # a tool, not a host
+
+
+def test_the_control_path_may_use_the_real_time_options(sim, hw):
+    """sensor_io and the control containers (docs/realtime.md): SCHED_FIFO and locked memory permitted
+    to the unprivileged user (rtprio, memlock limits; SYS_NICE), their options valid; nothing else."""
+    for compose in (sim, hw):
+        for name, svc in exo_services(compose).items():
+            control_path = name.startswith(("sensor-io-", "control-"))
+            assert ("SYS_NICE" in svc.get("cap_add", [])) == control_path, name
+            if not control_path:
+                assert "ulimits" not in svc, name
+                continue
+            assert svc["cap_add"] == ["SYS_NICE"] and svc["cap_drop"] == ["ALL"], name
+            assert svc["ulimits"] == {"rtprio": {"soft": 98, "hard": 98}, "memlock": {"soft": -1, "hard": -1}}
+            text = svc["environment"]["EXO_REALTIME"]
+            opts = realtime.effective(load_config(None).arm("right"), text)  # validated as the service does
+            assert opts["realtime.policy"] == "fifo" and opts["realtime.lock_memory"] is True, name
+            assert opts["realtime.priority"] == (80 if name.startswith("sensor-io-") else 70), name
+    quiet = load_compose({**ENVS["sim"], "EXO_REALTIME_CONTROL": "", "EXO_REALTIME_SENSOR_IO": ""})
+    assert {s["environment"]["EXO_REALTIME"] for s in exo_services(quiet).values() if "EXO_REALTIME" in
+            s.get("environment", {})} == {""}
 
 
 def test_the_zenoh_image_is_the_installed_zenoh_version(sim):
@@ -130,7 +176,7 @@ def test_the_router_runs_the_committed_config_with_credentials_mounted_read_only
 def test_each_service_runs_under_its_own_identity(sim):
     """The client config a service gets carries the credentials of its role, and only that one."""
     for name, svc in exo_services(sim).items():
-        role = SCRIPT_ROLE[svc["command"][0]]
+        role = role_of(svc)
         zcfg = option(svc["command"], "--zenoh-config") or svc["environment"]["EXO_ZENOH_CONFIG"]
         assert zcfg == f"/etc/exo/zenoh/client-{role}.json5", name
         src = host_path(svc, zcfg)
@@ -142,12 +188,14 @@ def test_each_service_runs_under_its_own_identity(sim):
 
 def test_health_is_the_liveliness_of_the_service_itself(sim):
     for name, svc in exo_services(sim).items():
-        if svc["command"][0] == "exo":
+        if name == "operator":
             continue
-        role, arm = SCRIPT_ROLE[svc["command"][0]], arm_of(svc["command"])
-        test = svc["healthcheck"]["test"]
-        assert test[1:6] == ["exo", "status", "--check", role, "--arm"], name
-        assert test[6] == (arm if arm != "both" else "right"), name  # a both-arms process: its right token
+        arm = arm_of(svc["command"])
+        test = liveliness_check(svc["healthcheck"]["test"])
+        assert test[:3] == ["exo", "status", "--check"] and test[4] == "--arm", name
+        # a composed process: its last component's token (all are declared at once, once every one is wired)
+        assert test[3] == hosted(svc)[-1], name
+        assert test[5] == (arm if arm != "both" else "right"), name  # a both-arms process: its right token
         assert option(test, "--zenoh-config") == option(svc["command"], "--zenoh-config"), name
         assert option(test, "--connect") == option(svc["command"], "--connect"), name
 
@@ -155,7 +203,7 @@ def test_health_is_the_liveliness_of_the_service_itself(sim):
 def test_restarts_never_move_anything(sim):
     """unless-stopped is safe because every service comes up in hold (docs/deploy.md); tools never restart."""
     for name, svc in exo_services(sim).items():
-        expected = "no" if svc["command"][0] == "exo" else "unless-stopped"
+        expected = "no" if name == "operator" else "unless-stopped"
         assert svc["restart"] == expected, name
         assert svc["stop_signal"] == "SIGTERM"
 
@@ -169,22 +217,22 @@ def test_one_deployment_config_for_every_service(env_name):
     assert configs == {expected}
 
 
-def test_default_up_is_the_simulated_stack(sim):
+def test_default_up_is_the_simulated_stack_in_the_composed_layout(sim):
     profiles = profiles_of(ENVS["sim"])
-    assert profiles == {"sim"}
+    assert profiles == {"sim", "composed"}
     up = active_services(sim, profiles)
-    run = sorted((s["command"][0], arm_of(s["command"])) for n, s in up.items() if n != "router")
-    assert run == [("exo-estimator", "left"), ("exo-estimator", "right"), ("exo-recorder", "both"),
-                   ("exo-reference", "left"), ("exo-reference", "right"),
-                   ("exo-sensor-io", "left"), ("exo-sensor-io", "right")]
-    assert "router" in up
+    assert sorted(up) == ["control-left", "control-right", "recorder", "router", "sensor-io-sim-left",
+                          "sensor-io-sim-right"]
+    assert set(chain(*(jobs(s) for n, s in up.items() if n != "router"))) == STACK_JOBS
+    for arm in ("right", "left"):
+        assert jobs(up[f"control-{arm}"]) == {("estimator", arm), ("reference", arm)}
     assert all(option(s["command"], "--backend") == "sim" for s in up.values()
                if s.get("command", [""])[0] == "exo-sensor-io")
 
 
 def test_hardware_runs_sensor_io_on_can_with_the_host_network(hw):
     profiles = profiles_of(ENVS["hardware"])
-    assert profiles == {"hardware"}
+    assert profiles == {"hardware", "composed"}
     up = active_services(hw, profiles)
     sio = [s for s in up.values() if s.get("command", [""])[0] == "exo-sensor-io"]
     assert sorted(arm_of(s["command"]) for s in sio) == ["left", "right"]
@@ -218,16 +266,34 @@ def test_mirror_profile_adds_the_mirror():
 
 
 def test_no_service_of_an_arm_can_run_twice(sim):
-    """Two services doing the same job for the same arm share a container_name, so compose refuses to
-    run them together (e.g. `--profile sim --profile hardware`: two sensor_io on one arm)."""
-    services = exo_services(sim)
-    for (a, sa), (b, sb) in combinations(services.items(), 2):
-        if (sa["command"][0], arm_of(sa["command"])) == (sb["command"][0], arm_of(sb["command"])):
-            assert sa.get("container_name") and sa.get("container_name") == sb.get("container_name"), (a, b)
-    for profiles in ({"sim"}, {"hardware"}, {"sim", "mirror"}, {"hardware", "mirror"}):
-        jobs = [(s["command"][0], arm_of(s["command"])) for n, s in active_services(sim, profiles).items()
-                if n != "router"]
-        assert len(jobs) == len(set(jobs)), profiles
+    """Whatever profiles are combined, either two active services share a container_name, so compose
+    refuses to start (`--profile sim --profile hardware`: two sensor_io on one arm; composed and
+    separate: two references on one arm), or no job (component, arm) runs twice."""
+    refused = []
+    for n in range(1, len(ALL_PROFILES) + 1):
+        for profiles in map(set, combinations(sorted(ALL_PROFILES), n)):
+            up = {k: v for k, v in active_services(sim, profiles).items() if k != "router"}
+            names = [s["container_name"] for s in up.values() if "container_name" in s]
+            if len(names) != len(set(names)):
+                refused.append(profiles)
+                continue
+            done = [j for s in up.values() for j in jobs(s)]
+            assert len(done) == len(set(done)), profiles
+    assert {"sim", "hardware"} in refused and {"composed", "separate"} in refused
+
+
+def test_the_separate_layout_does_the_same_jobs_in_one_container_each(sim):
+    """COMPOSE_PROFILES=sim,separate: estimator-X and reference-X instead of control-X, under the
+    estimator and reference identities, each reference after its arm's estimator is healthy."""
+    composed = active_services(sim, {"sim", "composed"})
+    separate = active_services(sim, {"sim", "separate"})
+    assert not any(n.startswith("control-") for n in separate)
+    assert {j for n, s in separate.items() if n != "router" for j in jobs(s)} == {
+        j for n, s in composed.items() if n != "router" for j in jobs(s)}
+    for arm in ("right", "left"):
+        assert [role_of(separate[f"{c}-{arm}"]) for c in ("estimator", "reference")] == ["estimator", "reference"]
+        assert separate[f"reference-{arm}"]["depends_on"][f"estimator-{arm}"] == {"condition": "service_healthy"}
+        assert separate[f"reference-{arm}"]["container_name"] == composed[f"control-{arm}"]["container_name"]
 
 
 def test_recorder_writes_trials_to_a_volume(sim):
@@ -256,10 +322,11 @@ def test_services_drop_privileges(sim):
         assert (DEPLOY / svc["build"]["context"]).resolve() == REPO
 
 
-def test_every_healthcheck_passes_exactly_when_its_service_is_alive(sim, hw):
+def test_every_healthcheck_passes_exactly_when_its_service_is_alive(sim, hw, tmp_path):
     """Each healthcheck line of compose.yaml, run as a process against the committed router config
     (its files mapped to the repository, its endpoint to this router): exit 0 once the service's
     liveliness token is up under its own identity, 1 before."""
+    free_path = tmp_path / "exo-heartbeat"
     router, endpoint = open_router()
     opened: list[zenoh.Session] = []
     try:
@@ -268,7 +335,12 @@ def test_every_healthcheck_passes_exactly_when_its_service_is_alive(sim, hw):
             if "healthcheck" not in svc:
                 continue
             argv = list(svc["healthcheck"]["test"][1:])
-            role, arm = SCRIPT_ROLE[svc["command"][0]], option(argv, "--arm")
+            assert argv[:4] == HEARTBEAT_CHECK
+            argv[0] = sys.executable
+            argv[4] = str(free_path)  # no heartbeat yet (as while a service waits for its router)
+            exo_at = argv.index("--") + 1
+            argv[exo_at] = str(Path(sys.executable).with_name(argv[exo_at]))
+            role, arm, service = role_of(svc), option(argv, "--arm"), option(argv, "--check")
             zcfg = host_path(svc, option(argv, "--zenoh-config"))
             if REPO not in zcfg.parents:  # hardware.env: the lab's file of the same role
                 zcfg = ZENOH_DIR / zcfg.name
@@ -277,15 +349,14 @@ def test_every_healthcheck_passes_exactly_when_its_service_is_alive(sim, hw):
                 argv[argv.index("--connect") + 1] = endpoint
             else:
                 argv += ["--connect", endpoint]
-            argv[0] = str(Path(sys.executable).with_name(argv[0]))
             before = subprocess.run(argv, capture_output=True, text=True, timeout=60, cwd=REPO)
             assert before.returncode == 1 and "Traceback" not in before.stderr, f"{name}: {before.stderr[-1500:]}"
             s = zenoh.open(client_conf(endpoint, role))
             opened.append(s)
-            token = s.liveliness().declare_token(f"exo/alive/{arm}/{role}")
+            token = s.liveliness().declare_token(f"exo/alive/{arm}/{service}")
             inbox = Inbox()
-            watch = s.liveliness().declare_subscriber(f"exo/alive/{arm}/{role}", inbox.on_token, history=True)
-            assert inbox.wait_for(f"exo/alive/{arm}/{role}")
+            watch = s.liveliness().declare_subscriber(f"exo/alive/{arm}/{service}", inbox.on_token, history=True)
+            assert inbox.wait_for(f"exo/alive/{arm}/{service}")
             after = subprocess.run(argv, capture_output=True, text=True, timeout=60, cwd=REPO)
             assert after.returncode == 0, f"{name}: {after.stderr[-1500:]}"
             watch.undeclare()
@@ -313,8 +384,9 @@ def test_one_variable_sets_the_router_address(env_name):
 COMPOSE_TEXT = (DEPLOY / "compose.yaml").read_text()
 
 
-@pytest.mark.parametrize("profiles", [{"sim"}, {"hardware"}, {"sim", "mirror"}, {"hardware", "mirror"},
-                                      {"sim", "tools"}])
+@pytest.mark.parametrize("profiles", [{"sim", "composed"}, {"hardware", "composed"}, {"sim", "separate"},
+                                      {"sim", "composed", "mirror"}, {"hardware", "composed", "mirror"},
+                                      {"hardware", "separate", "mirror"}, {"sim", "composed", "tools"}])
 def test_start_up_waits_for_a_healthy_router_and_upstream(sim, profiles):
     """Every service waits until the router (and each reference until its estimator) is healthy;
     every dependency runs in the same profiles and has a healthcheck; no cycle."""
@@ -328,7 +400,8 @@ def test_start_up_waits_for_a_healthy_router_and_upstream(sim, profiles):
             assert dep in up, f"{name} depends on {dep}, which {sorted(profiles)} does not start"
             assert cond["condition"] == "service_healthy" and "healthcheck" in up[dep], (name, dep)
     for arm in ("right", "left"):
-        assert f"estimator-{arm}" in up[f"reference-{arm}"]["depends_on"]
+        if f"reference-{arm}" in up:  # separate: a reference without torques would only hold
+            assert f"estimator-{arm}" in up[f"reference-{arm}"]["depends_on"]
     seen: set[str] = set()
 
     def visit(name: str, path: tuple[str, ...]) -> None:
@@ -362,9 +435,9 @@ def test_per_arm_identities_mount_each_arms_own_file():
     env = {**ENVS["hardware"], "EXO_ARM_IDENTITY_RIGHT": "-right", "EXO_ARM_IDENTITY_LEFT": "-left"}
     compose = load_compose(env)
     for name, svc in exo_services(compose).items():
-        role = SCRIPT_ROLE[svc["command"][0]]
+        role = role_of(svc)
         zcfg = option(svc["command"], "--zenoh-config") or svc["environment"]["EXO_ZENOH_CONFIG"]
         arm = option(svc["command"], "--arm")
-        per_arm = role in ("sensor_io", "estimator", "reference")
+        per_arm = role in PER_ARM_ROLES
         expected = f"client-{role}-{arm}.json5" if per_arm else f"client-{role}.json5"
         assert host_path(svc, zcfg).name == expected, name

@@ -198,13 +198,58 @@ def test_every_package_of_pyproject_is_copied():
 
 
 # --------------------------------------------------------------------------- native libraries
-def apt_packages() -> set[str]:
-    """The Debian packages the Dockerfile installs."""
-    out: set[str] = set()
+def apt_requests() -> list[str]:
+    """The package arguments of every ``apt-get install`` of the Dockerfile, as written."""
+    out: list[str] = []
     for run in of("RUN"):
         for m in re.finditer(r"apt-get install ([^&;|]*)", run):
-            out |= {w for w in m.group(1).split() if not w.startswith("-")}
+            out += [w for w in m.group(1).split() if not w.startswith("-")]
     return out
+
+
+def apt_pins() -> dict[str, str | None]:
+    """package -> the exact version it is pinned to (``name=version``), None if unpinned."""
+    return {name: (version or None) for name, _, version in (w.partition("=") for w in apt_requests())}
+
+
+def apt_packages() -> set[str]:
+    """The Debian packages the Dockerfile installs."""
+    return set(apt_pins())
+
+
+#: a Debian version: [epoch:]upstream[-revision], no range, no wildcard, no release name
+DEBIAN_VERSION = re.compile(r"(\d+:)?[0-9][A-Za-z0-9.+~]*(-[A-Za-z0-9.+~]+)?")
+
+
+def test_every_debian_package_is_pinned_to_an_exact_version():
+    pins = apt_pins()
+    assert {"tini", "libgomp1", "libquadmath0"} <= set(pins)
+    unpinned = sorted(n for n, v in pins.items() if v is None)
+    assert not unpinned, f"apt-get install without an exact version (name=version): {unpinned}"
+    for name, version in pins.items():
+        assert DEBIAN_VERSION.fullmatch(version or ""), f"{name}={version}: not an exact Debian version"
+        assert "/" not in name and "*" not in (version or ""), name  # no target release, no glob
+    assert not any(w.startswith(("-t", "--target-release")) for run in of("RUN") for w in run.split())
+
+
+def _bookworm_host() -> bool:
+    version = Path("/etc/debian_version")
+    return shutil.which("apt-cache") is not None and version.exists() and version.read_text().startswith("12")
+
+
+@pytest.mark.skipif(not _bookworm_host(), reason="needs a bookworm host with apt lists")
+def test_the_pinned_versions_are_bookworms_where_this_host_can_tell():
+    """On a bookworm host whose apt lists are present (apt-get update), each pin is a version the
+    archive offers (the build would fail otherwise); a package the host's lists lack is skipped."""
+    checked = 0
+    for name, version in apt_pins().items():
+        done = subprocess.run(["apt-cache", "madison", name], capture_output=True, text=True)
+        offered = {line.split("|")[1].strip() for line in done.stdout.splitlines() if line.count("|") >= 2}
+        if offered:
+            assert version in offered, f"{name}={version} is not in this host's bookworm lists: {sorted(offered)}"
+            checked += 1
+    if not checked:
+        pytest.skip("this host's apt lists are empty (apt-get update)")
 
 
 @cache

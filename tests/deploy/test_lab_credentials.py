@@ -15,6 +15,8 @@ import zenoh
 
 from tests.deploy.deploy_model import (
     DEPLOY,
+    PER_ARM_ROLES,
+    REPO,
     ROLES,
     ROUTER_CONFIG,
     Inbox,
@@ -218,20 +220,33 @@ def per_arm_acl_allows(acl: dict, ident: str, flow: str, message: str, key: str)
 
 def test_per_arm_identities_write_one_arm_only(per_arm_dir):
     users = dictionary(per_arm_dir / "credentials.txt")
-    per_arm = {f"{r}-{a}" for r in ("sensor_io", "estimator", "reference") for a in ("right", "left")}
+    per_arm = {f"{r}-{a}" for r in PER_ARM_ROLES for a in ("right", "left")}
     assert set(users) == per_arm | {"mirror", "recorder", "trial", "operator", "viewer"}
     for ident in users:
         assert config_json(per_arm_dir / f"client-{ident}.json5", "transport/auth/usrpwd/user") == ident
     acl = config_json(per_arm_dir / "router.json5", "access_control")
-    owned = {"sensor_io": "exo/{}/sensors", "estimator": "exo/{}/torque", "reference": "exo/{}/reference"}
-    for role, key in owned.items():
+    # role -> (what it publishes, the services whose tokens and config it declares)
+    owned = {"sensor_io": (["exo/{}/sensors"], ["sensor_io"]), "estimator": (["exo/{}/torque"], ["estimator"]),
+             "reference": (["exo/{}/reference"], ["reference"]),
+             "control": (["exo/{}/torque", "exo/{}/reference"], ["estimator", "reference"])}
+    for role, (keys, services) in owned.items():
         for arm, other in (("right", "left"), ("left", "right")):
             ident = f"{role}-{arm}"
-            assert per_arm_acl_allows(acl, ident, "ingress", "put", key.format(arm))
-            assert not per_arm_acl_allows(acl, ident, "ingress", "put", key.format(other))
-            assert per_arm_acl_allows(acl, ident, "ingress", "liveliness_token", f"exo/alive/{arm}/{role}")
-            assert not per_arm_acl_allows(acl, ident, "ingress", "liveliness_token", f"exo/alive/{other}/{role}")
-            assert not per_arm_acl_allows(acl, ident, "ingress", "declare_queryable", f"exo/{other}/{role}/config/set")
+            for key in keys:
+                assert per_arm_acl_allows(acl, ident, "ingress", "put", key.format(arm)), (ident, key)
+                assert not per_arm_acl_allows(acl, ident, "ingress", "put", key.format(other)), (ident, key)
+            for svc in services:
+                assert per_arm_acl_allows(acl, ident, "ingress", "liveliness_token", f"exo/alive/{arm}/{svc}")
+                assert not per_arm_acl_allows(acl, ident, "ingress", "liveliness_token", f"exo/alive/{other}/{svc}")
+                assert not per_arm_acl_allows(acl, ident, "ingress", "declare_queryable",
+                                              f"exo/{other}/{svc}/config/set")
+                assert per_arm_acl_allows(acl, ident, "ingress", "put", f"exo/{arm}/status/{svc}")
+                assert not per_arm_acl_allows(acl, ident, "ingress", "put", f"exo/{other}/status/{svc}")
+    # control-right: exactly its arm's torque, reference and the two Status keys, nothing else
+    assert {k for k in ("exo/right/torque", "exo/right/reference", "exo/left/torque", "exo/left/reference",
+                        "exo/right/sensors", "exo/right/mirror", "exo/estop", "exo/trial/cue")
+            if per_arm_acl_allows(acl, "control-right", "ingress", "put", k)} == {"exo/right/torque",
+                                                                                  "exo/right/reference"}
     # the shared identities and every other rule are the committed ones
     committed = config_json(ROUTER_CONFIG, "access_control")
     shared = ("mirror", "recorder", "trial", "operator", "viewer")
@@ -239,9 +254,10 @@ def test_per_arm_identities_write_one_arm_only(per_arm_dir):
     assert {p["id"]: p for p in acl["policies"] if p["id"] in keep} == keep
 
 
-def test_a_per_arm_reference_cannot_move_the_other_arm(per_arm_dir):
-    """Live, on the generated router: reference-left's reference for the right arm never reaches the
-    right arm's sensor_io, while reference-right's does."""
+@pytest.mark.parametrize("role", ["reference", "control"])
+def test_a_per_arm_reference_cannot_move_the_other_arm(per_arm_dir, role):
+    """Live, on the generated router: reference-left's (control-left's) reference for the right arm
+    never reaches the right arm's sensor_io, while reference-right's (control-right's) does."""
     router, endpoint = lab_router(per_arm_dir)
     opened: list[zenoh.Session] = []
     try:
@@ -252,7 +268,7 @@ def test_a_per_arm_reference_cannot_move_the_other_arm(per_arm_dir):
 
         inbox = Inbox()
         _sub = lab("sensor_io-right").declare_subscriber("exo/right/reference", inbox.on_sample)
-        right, left = lab("reference-right"), lab("reference-left")
+        right, left = lab(f"{role}-right"), lab(f"{role}-left")
         assert publish_until_seen(right, "exo/right/reference", b"right-before", inbox)
         left.put("exo/right/reference", b"from-left")
         assert publish_until_seen(right, "exo/right/reference", b"right-after", inbox)
@@ -264,3 +280,17 @@ def test_a_per_arm_reference_cannot_move_the_other_arm(per_arm_dir):
         for s in opened:
             s.close()
         router.close()
+
+
+def test_without_cryptography_the_script_says_to_install_the_lab_extra(tmp_path, monkeypatch, capsys):
+    """make_lab_credentials.py needs cryptography, the project's `lab` extra (what the exo host installs)."""
+    import sys
+    import tomllib
+
+    extras = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    assert any(r.startswith("cryptography") for r in extras["lab"])
+    monkeypatch.setitem(sys.modules, "cryptography", None)  # import cryptography -> ImportError
+    assert make_lab_credentials().main([str(tmp_path / "lab")]) == 2
+    err = capsys.readouterr().err
+    assert "pip install '.[lab]'" in err and "cryptography" in err
+    assert not (tmp_path / "lab").exists()

@@ -72,6 +72,12 @@ CONTROL = ("trial", "operator")
 READERS = ("recorder", "trial", "operator")
 CHANGERS = ("operator",)
 SERVES_CONFIG = [r for r in ROLES if r not in ("operator", "viewer")]
+#: the services a role's process declares (liveliness, Status, config): control = estimator + reference
+SERVICES_OF = {role: ["estimator", "reference"] if role == "control" else [role] for role in ROLES}
+
+
+def own_config_keys(role: str) -> list[str]:
+    return [k for svc in SERVICES_OF[role] for k in (f"exo/*/{svc}/config", f"exo/*/{svc}/config/set")]
 
 #: what each identity may SEND (ingress at the router): the whole power of an identity
 EXPECTED_INGRESS = {
@@ -79,6 +85,7 @@ EXPECTED_INGRESS = {
         "put": {"sensor_io": ["exo/*/sensors", "exo/*/status/sensor_io", "exo/*/truth"],
                 "estimator": ["exo/*/status/estimator", "exo/*/torque"],
                 "reference": ["exo/*/reference", "exo/*/status/reference"],
+                "control": ["exo/*/reference", "exo/*/status/estimator", "exo/*/status/reference", "exo/*/torque"],
                 "mirror": ["exo/*/mirror", "exo/*/status/mirror"],
                 "recorder": ["exo/*/status/recorder"],
                 "trial": ["exo/*/status/trial", "exo/estop", "exo/trial/cue"],
@@ -88,6 +95,7 @@ EXPECTED_INGRESS = {
         "declare_subscriber": {"sensor_io": ["exo/*/reference", "exo/estop", "exo/trial/cue"],
                                "estimator": ["exo/*/sensors", "exo/estop"],
                                "reference": ["exo/*/mirror", "exo/*/sensors", "exo/*/torque", "exo/estop"],
+                               "control": ["exo/*/mirror", "exo/*/sensors", "exo/*/torque", "exo/estop"],
                                "mirror": ["exo/*/sensors", "exo/estop"],
                                "recorder": ["exo/**"],
                                "trial": ["exo/*/reference", "exo/*/sensors", "exo/*/status/*", "exo/estop"],
@@ -95,9 +103,9 @@ EXPECTED_INGRESS = {
                                "viewer": ["exo/**"]}[role],
         "query": (["exo/*/*/config"] if role in READERS else []) + (
             ["exo/*/*/config/set"] if role in CHANGERS else []),
-        "declare_queryable": [f"exo/*/{role}/config", f"exo/*/{role}/config/set"] if role in SERVES_CONFIG else [],
-        "reply": [f"exo/*/{role}/config", f"exo/*/{role}/config/set"] if role in SERVES_CONFIG else [],
-        "liveliness_token": [] if role == "operator" else [f"exo/alive/*/{role}"],
+        "declare_queryable": own_config_keys(role) if role in SERVES_CONFIG else [],
+        "reply": own_config_keys(role) if role in SERVES_CONFIG else [],
+        "liveliness_token": [] if role == "operator" else [f"exo/alive/*/{svc}" for svc in SERVICES_OF[role]],
         "declare_liveliness_subscriber": ["exo/alive/**"],
         "liveliness_query": ["exo/alive/**"],
     }
@@ -111,6 +119,7 @@ EXPECTED_EGRESS = {
         "put": {"sensor_io": ["exo/*/reference", "exo/estop", "exo/trial/cue"],
                 "estimator": ["exo/*/sensors", "exo/estop"],
                 "reference": ["exo/*/mirror", "exo/*/sensors", "exo/*/torque", "exo/estop"],
+                "control": ["exo/*/mirror", "exo/*/sensors", "exo/*/torque", "exo/estop"],
                 "mirror": ["exo/*/sensors", "exo/estop"],
                 "recorder": ["exo/**"],
                 "trial": ["exo/*/reference", "exo/*/sensors", "exo/*/status/*", "exo/estop"],
@@ -155,7 +164,9 @@ def test_each_identity_receives_only_what_it_needs(role):
 
 @pytest.mark.parametrize("arm", ["right", "left"])
 def test_only_reference_may_publish_references_and_only_the_console_identities_the_estop(arm):
-    assert [r for r in ROLES if may(r, "ingress", "put", f"exo/{arm}/reference")] == ["reference"]
+    # the reference service (separate layout) and the control process hosting it (composed layout)
+    assert [r for r in ROLES if may(r, "ingress", "put", f"exo/{arm}/reference")] == ["reference", "control"]
+    assert [r for r in ROLES if may(r, "ingress", "put", f"exo/{arm}/torque")] == ["estimator", "control"]
     assert [r for r in ROLES if may(r, "ingress", "put", "exo/estop")] == list(CONTROL)
     for service in ("sensor_io", "estimator", "reference", "mirror", "recorder"):
         assert [r for r in ROLES if may(r, "ingress", "query", f"exo/{arm}/{service}/config")] == list(READERS)
@@ -364,6 +375,22 @@ def test_services_publish_only_their_own_keys(connect, role, key, owner):
     inbox = Inbox()
     _sub = connect("recorder").declare_subscriber("exo/**", inbox.on_sample)
     assert_not_delivered(connect(owner), connect(role), key, inbox)
+
+
+def test_the_control_identity_publishes_torque_and_references_and_nothing_else(connect):
+    """The composed layout's identity (compose's control-X): the estimator's and the reference's outputs
+    and Status reach the recorder and sensor_io; sensors, mirror targets, cues, e-stops, other
+    services' Status do not."""
+    recorder, sensor_io = Inbox(), Inbox()
+    _subs = [connect("recorder").declare_subscriber("exo/**", recorder.on_sample),
+             connect("sensor_io").declare_subscriber("exo/right/reference", sensor_io.on_sample)]
+    control = connect("control")
+    assert publish_until_seen(control, "exo/right/reference", b"control-ref", sensor_io)
+    for key in ("exo/right/torque", "exo/left/reference", "exo/right/status/estimator", "exo/right/status/reference"):
+        assert publish_until_seen(control, key, f"control:{key}".encode(), recorder), key
+    for key, owner in [("exo/right/sensors", "sensor_io"), ("exo/right/mirror", "mirror"), ("exo/trial/cue", "trial"),
+                       ("exo/estop", "operator"), ("exo/right/status/sensor_io", "sensor_io")]:
+        assert_not_delivered(connect(owner), control, key, recorder)
 
 
 def test_the_control_chain_flows(connect):

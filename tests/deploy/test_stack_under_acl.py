@@ -36,10 +36,10 @@ from exo_ul8.messages import JointReference, Status
 from services.trial.runner import TrialError
 from tests.deploy.deploy_model import (
     REPO,
-    SCRIPT_ROLE,
     active_services,
     client_conf,
     client_config_path,
+    jobs,
     load_compose,
     local_command,
     open_router,
@@ -75,8 +75,7 @@ class ComposeProcesses:
             if name == "router" or not self.only(name):
                 continue
             argv = local_command(svc, self.endpoint, {"trials": self.trials})
-            arm = option(argv, "--arm")
-            self.alive |= {(a, SCRIPT_ROLE[svc["command"][0]]) for a in (["right", "left"] if arm == "both" else [arm])}
+            self.alive |= {(a, c) for c, a in jobs(svc)}
             if svc["command"][0] == "exo-sensor-io" and option(argv, "--arm") == TRAINED:
                 argv += ["--speed", "0"]
             log = open(self.logs / f"{name}.log", "wb")  # noqa: SIM115 - closed in stop()
@@ -255,7 +254,7 @@ def test_a_trial_runs_through_a_tls_router_with_generated_certificates(tmp_path)
     session = None
     try:
         stack.start()
-        assert {n for n in stack.procs} == {f"sensor-io-sim-{TRAINED}", f"estimator-{TRAINED}", f"reference-{TRAINED}"}
+        assert {n for n in stack.procs} == {f"sensor-io-sim-{TRAINED}", f"control-{TRAINED}"}
         session = zenoh.open(client_conf(endpoint, "trial", path=lab / "client-trial.json5"))
         wait_services(session, [TRAINED], ("sensor_io", "estimator", "reference"), timeout_s=START_S,
                       check=stack.check)
