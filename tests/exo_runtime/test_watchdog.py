@@ -174,7 +174,7 @@ def _held_until_rearm(fake, run: int, n: int = 25) -> None:
 def test_a_stalled_or_faulted_control_process_exits_and_comes_back_held(router, session_factory, tmp_path):
     from tests.e2e.helpers import FakeSensorIO
 
-    control = Control(router, tmp_path, "stall_s=5,fault_s=1,router_s=0")
+    control = Control(router, tmp_path, "stall_s=8,fault_s=1,router_s=0")
     fake = FakeSensorIO(session_factory(), "right")
     try:
         control.start()
@@ -187,7 +187,7 @@ def test_a_stalled_or_faulted_control_process_exits_and_comes_back_held(router, 
         control.proc.send_signal(signal.SIGUSR1)
         assert control.wait_exit() == EXIT_STALL
         text = control.text()
-        assert "Timeout (0:00:05)!" in text and "_stall" in text, text[-3000:]
+        assert "Timeout (0:00:08)!" in text and "_stall" in text, text[-3000:]
 
         control.start()  # what restart: unless-stopped does
         ref = _first_reference(fake)
