@@ -32,12 +32,16 @@ PAPER_TABLE_III_MW = {"S1": {"A": (89, 176, 345), "B": (155, 544, 507)},
 
 #: the honest sentence printed under the side-by-side table (docs/report.md has the details)
 PAPER_NOTE = (
-    "The simulated subjects are tuned to the paper's ranges only through their motor variability (path curvature, "
-    "end-point scatter, signal-dependent noise, tremor; exo_sim/person.py); the paper's Table II reads as "
-    "sqrt(Σ over segments of the segment's mean square), the column it should be compared with. Their arms are "
-    "lighter on the upper-arm cuff than the paper's subjects (that cuff carries little of the simulated arm's "
-    "weight), so the upper-cuff power stays below the paper's; the paper's subjects also had 5 min of "
-    "familiarisation with a real, imperfectly compensated machine, which the simulation does not model.")
+    "Where the simulation differs from the paper, and why: Table II comes to the paper's range only in the "
+    "sqrt(Σ over segments of the segment's mean square) reading, the paper's formula read literally, and only "
+    "because one subject parameter, the path curvature of a reach (exo_sim/person.py, via_sd_m), was set to the "
+    "paper; every other variability parameter is from the motor-control literature (docs/tuning.md). Table III "
+    "is set by the admittance and the task, not by the person: dq = kp Γ̂ makes the power of a move about "
+    "Σ_j dq_j² / kp_j, so the shipped kp (chosen on the simulated arm) and the 8 cm target spacing at 3 s per "
+    "move fix it; literature-range changes of the subjects (misalignment 5x, co-contraction 2.5x, cuff "
+    "stiffness 0.3-3x) move it by 15 % at most, and were not made. The upper-arm cuff, close to the shoulder, "
+    "moves least and stays below the paper's values. The paper's subjects also had 5 min of familiarisation "
+    "with a real, imperfectly compensated machine, which the simulation does not model.")
 
 
 def base_subject(label: str) -> str:
@@ -121,6 +125,18 @@ METRICS: dict[str, tuple[str, float, str, Callable[[Any], float]]] = {
 }
 
 
+def _joint_sd_deg(j: int) -> Callable[[Any], float]:
+    def get(b: Any) -> float:
+        q = getattr(b, "q_movement_rad", None)
+        return float(np.degrees(np.std(q[:, j]))) if q is not None and len(q) > 1 else math.nan
+
+    return get
+
+
+METRICS["joint_sd_j3"] = ("deg", 1.0, ".2f", _joint_sd_deg(2))
+METRICS["joint_sd_j5"] = ("deg", 1.0, ".2f", _joint_sd_deg(4))
+
+
 def add_metric(name: str, unit: str, scale: float, fmt: str, getter: Callable[[Any], float]) -> None:
     """Register another per-block metric (e.g. the torque error against ground truth)."""
     METRICS[name] = (unit, scale, fmt, getter)
@@ -160,6 +176,86 @@ def summarize(blocks: Sequence[Any]) -> RepeatSummary:
     return RepeatSummary(stats, paired, reps)
 
 
+#: "comparable" for the paper's qualitative statements: B / A within this factor (the paper's own Table II
+#: B / A ratios are 0.90-1.04)
+COMPARABLE = 1.25
+
+
+def _abs_log_ratio(x: float, y: float) -> float:
+    return abs(math.log(x / y)) if x > 0 and y > 0 and math.isfinite(x) and math.isfinite(y) else math.nan
+
+
+def within_factor_two(sim: float, paper: float) -> bool:
+    return math.isfinite(sim) and paper > 0 and 0.5 <= sim / paper <= 2.0
+
+
+def paper_comparison(summary: RepeatSummary) -> dict[str, Any]:
+    """How the simulated means compare with the paper: Table II / III cells within a factor of two, and
+    the paper's four qualitative findings, each reproduced or not (``None``: not computable here).
+
+    Findings (paper section V): (1) task-space error comparable between the schemes (Table II); (2) joint
+    jerk comparable (Fig. 7b); (3) scheme B evens out the forearm ("lower") and handle power exchange
+    (Table III): |log(handle / forearm)| smaller under B than under A; (4) joints 3 and 5 are used less
+    under A than under B (Fig. 6, 7a): their angle's SD during the movements larger under B. "Comparable"
+    is a B / A ratio within 1 / :data:`COMPARABLE` .. :data:`COMPARABLE` for every subject."""
+    cells: dict[str, list[bool]] = {"table2_sum_of_segment_ms": [], "table2_rms": [],
+                                    **{f"table3_{s}": [] for s in SENSORS}}
+    ratios: dict[str, list[float]] = {"error": [], "jerk": []}
+    even: list[tuple[float, float]] = []
+    usage: list[tuple[str, float, float, float, float]] = []
+    for (subj, _arm), by_scheme in summary.stats.items():
+        for sc, st in by_scheme.items():
+            p2 = PAPER_TABLE_II_M.get(subj, {}).get(sc)
+            p3 = PAPER_TABLE_III_MW.get(subj, {}).get(sc)
+            if p2:
+                cells["table2_sum_of_segment_ms"].append(within_factor_two(st["task_error_sum_of_segment_ms"].mean, p2))
+                cells["table2_rms"].append(within_factor_two(st["task_error_rms"].mean, p2))
+            if p3:
+                for s, pv in zip(SENSORS, p3, strict=True):
+                    cells[f"table3_{s}"].append(within_factor_two(st[f"power_{s}"].mean, float(pv)))
+        if "A" in by_scheme and "B" in by_scheme:
+            a, b = by_scheme["A"], by_scheme["B"]
+            ratios["error"].append(b["task_error_rms"].mean / a["task_error_rms"].mean)
+            ratios["jerk"].append(b["jerk_median_mean_over_joints"].mean / a["jerk_median_mean_over_joints"].mean)
+            even.append((_abs_log_ratio(a["power_handle"].mean, a["power_forearm"].mean),
+                         _abs_log_ratio(b["power_handle"].mean, b["power_forearm"].mean)))
+            usage.append((subj, a["joint_sd_j3"].mean, b["joint_sd_j3"].mean, a["joint_sd_j5"].mean,
+                          b["joint_sd_j5"].mean))
+
+    def comparable(r: list[float]) -> bool | None:
+        r = [x for x in r if math.isfinite(x)]
+        return None if not r else all(1.0 / COMPARABLE <= x <= COMPARABLE for x in r)
+
+    def rng(r: list[float]) -> str:
+        return f"B / A {min(r):.2f}-{max(r):.2f}" if r else "-"
+
+    p_even = [(_abs_log_ratio(p["A"][2], p["A"][1]), _abs_log_ratio(p["B"][2], p["B"][1]))
+              for p in PAPER_TABLE_III_MW.values()]
+    even = [(a, b) for a, b in even if math.isfinite(a) and math.isfinite(b)]
+    even_ok = None if not even else sum(b < a for a, b in even) > len(even) / 2
+    use_ok = None
+    if usage and all(math.isfinite(x) for u in usage for x in u[1:]):
+        use_ok = sum(b3 > a3 and b5 > a5 for _s, a3, b3, a5, b5 in usage) > len(usage) / 2
+    findings = [
+        {"finding": "task-space error comparable between schemes (Table II)",
+         "paper": "B / A 0.90-1.04", "simulation": rng(ratios["error"]), "reproduced": comparable(ratios["error"])},
+        {"finding": "joint jerk comparable between schemes (Fig. 7b)", "paper": "comparable distributions",
+         "simulation": rng(ratios["jerk"]) + " (median |jerk|, mean over joints)",
+         "reproduced": comparable(ratios["jerk"])},
+        {"finding": "scheme B evens out forearm and handle power exchange (Table III)",
+         "paper": "|ln(handle / forearm)| A " + ", ".join(f"{a:.2f}" for a, _ in p_even) + "; B "
+         + ", ".join(f"{b:.2f}" for _, b in p_even),
+         "simulation": ("|ln(handle / forearm)| A " + ", ".join(f"{a:.2f}" for a, _ in even) + "; B "
+                        + ", ".join(f"{b:.2f}" for _, b in even)) if even else "-",
+         "reproduced": even_ok},
+        {"finding": "joints 3 and 5 used less under A than under B (Fig. 6, 7a)", "paper": "yes (subject 1 shown)",
+         "simulation": "; ".join(f"{s}: j3 SD {a3:.1f} / {b3:.1f} deg, j5 {a5:.1f} / {b5:.1f} deg (A / B)"
+                                 for s, a3, b3, a5, b5 in usage) or "-",
+         "reproduced": use_ok},
+    ]
+    return {"within_factor_two": {k: [sum(v), len(v)] for k, v in cells.items()}, "findings": findings}
+
+
 def render_markdown(summary: RepeatSummary) -> list[str]:
     """Markdown lines: per subject the metrics of each scheme (mean [95 % CI]) and B - A, then the
     paper's Tables II and III beside the simulated means."""
@@ -191,5 +287,20 @@ def render_markdown(summary: RepeatSummary) -> list[str]:
                 st["task_error_sum_of_segment_ms"].fmt(".1f", 1e3),
                 "/".join(str(x) for x in p3) if p3 else "-",
                 "/".join(st[f"power_{s}"].fmt(".0f") for s in SENSORS)]) + " |")
+    lines.append("")
+    cmp = paper_comparison(summary)
+    w = cmp["within_factor_two"]
+
+    def frac(k: str) -> str:
+        return "{}/{}".format(*w[k])
+
+    lines += [f"Cells within a factor of two of the paper: Table II {frac('table2_sum_of_segment_ms')} in the "
+              f"sqrt(Σ segment MS) reading, {frac('table2_rms')} as a true RMS; Table III upper "
+              f"{frac('table3_upper')}, forearm {frac('table3_forearm')}, handle {frac('table3_handle')}.", "",
+              "### The paper's qualitative findings", "",
+              "| finding | paper | simulation | reproduced |", "|---|---|---|---|"]
+    for f in cmp["findings"]:
+        verdict = {True: "yes", False: "**no**", None: "n/a"}[f["reproduced"]]
+        lines.append(f"| {f['finding']} | {f['paper']} | {f['simulation']} | {verdict} |")
     lines.append("")
     return lines

@@ -161,10 +161,11 @@ class Report:
         return None
 
     def to_dict(self) -> dict[str, Any]:
-        from exo_analysis.repeats import summarize
+        from exo_analysis.repeats import paper_comparison, summarize
 
+        summary = summarize(self.blocks)
         return {"source": self.source, "reach_tolerance_m": self.reach_tolerance_m, "warnings": self.warnings,
-                "repeats": summarize(self.blocks).to_dict(),
+                "repeats": summary.to_dict(), "paper_comparison": paper_comparison(summary),
                 "blocks": [b.to_dict() for b in self.blocks],
                 "tables": [{"key": k, "title": title, "head": head, "rows": rows}
                            for k, (title, fn) in TABLES.items() for head, rows in [fn(self)]],

@@ -16,7 +16,9 @@ the noise-free wrenches at the sample), ``human_q`` (N, 7), ``tip``,
 exo, truth), ``mode`` (N,) str, ``segment`` (N,) int; per movement segment: ``seg_from``, ``seg_to``
 (int), ``seg_t_start``, ``seg_t_end`` (s), ``final_error_m`` (exo tip to target at the segment's end),
 ``touch_time_s`` (first time within ``touch_m`` after the cue, NaN if never); and the scalars
-``mean_power_W`` {sensor} (mean |power|), ``max_force_N`` {sensor}, ``n_hold`` (cycles in hold).
+``mean_power_W`` {sensor} (mean |power|), ``max_force_N`` {sensor}, ``n_hold`` (cycles in hold),
+``n_limited`` (cycles in which a position, velocity or acceleration limit of the reference generator
+clipped some joint's reference).
 """
 
 from __future__ import annotations
@@ -64,6 +66,7 @@ def run_offline(cfg: ArmConfig, side: str, subject: str = "S1", targets: Sequenc
     wrench = {s: np.zeros((n, 6)) for s in SENSORS}
     power = {s: np.zeros(n) for s in SENSORS}
     t_s, mode, segment = np.zeros(n), np.empty(n, dtype=object), np.zeros(n, dtype=int)
+    limited = np.zeros(n, dtype=bool)
     seg_t0, seg_t1, final_err, touch = [], [], [], []
     k = 0
     for si, (a, b) in enumerate(plan):
@@ -80,6 +83,7 @@ def run_offline(cfg: ArmConfig, side: str, subject: str = "S1", targets: Sequenc
             sim.step(ref.q_ref, ref.dq_ref, hold=ref.mode == "hold")
             # record (the sample fed to the controller and the reference it produced)
             t_s[k], mode[k], segment[k] = s.t_ns * 1e-9, ref.mode, si
+            limited[k] = bool(np.any(ref.limited))
             rec["q"][k], rec["dq"][k] = s.q, s.dq
             rec["q_ref"][k], rec["dq_ref"][k], rec["gamma"][k] = ref.q_ref, ref.dq_ref, est.gamma
             rec["human_q"][k] = sim.human_q
@@ -101,5 +105,5 @@ def run_offline(cfg: ArmConfig, side: str, subject: str = "S1", targets: Sequenc
                  "final_error_m": np.array(final_err), "touch_time_s": np.array(touch),
                  "mean_power_W": {s: float(np.mean(np.abs(power[s]))) for s in SENSORS},
                  "max_force_N": {s: float(np.max(np.linalg.norm(wrench[s][:, :3], axis=1))) for s in SENSORS},
-                 "n_hold": int(np.sum(mode == "hold"))}
+                 "n_hold": int(np.sum(mode == "hold")), "n_limited": int(np.sum(limited))}
     return out

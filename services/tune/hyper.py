@@ -1,21 +1,44 @@
-"""``exo tune hyper``: fit scheme A's hyper gains (eq. 4, ``estimator.hyper_gains.alpha`` 7x3) in the
-in-process closed loop (:func:`exo_sim.offline.run_offline`: simulated arm + person -> estimator core ->
-reference core, no Zenoh) on the simulated subjects.
+"""``exo tune hyper``: fit scheme A's hyper gains (eq. 4, ``estimator.hyper_gains.alpha`` 7x3) and,
+with ``--pd`` (the default), scheme A's PD admittance (eq. 18: ``reference.pd.kp``, ``kd``,
+``filter_hz``) in the in-process closed loop (:func:`exo_sim.offline.run_offline`: simulated arm +
+person -> estimator core -> reference core, no Zenoh) on the simulated subjects.
 
-Objective: the mean power exchange of Table III (sum over the three cuffs of mean |F·v|, mW), averaged
-over the training subjects. Constraints, each against the shipped gains on the same subject, seed and
-targets (common random numbers, so the comparison is paired): task-space error (Table II, RMS) at
-most ``1 + error_margin`` (10 %) times the shipped one, every target touched, median joint jerk not
-above the shipped one, and the safety limits never hit (no cycle in hold: a wrench above
-``safety.max_wrench_*``, a saturated sensor or a tracking error would latch hold). A candidate that
-violates a constraint is infeasible whatever its power.
+Objective: the mean power exchange of Table III (sum over the three cuffs of mean |F·v|), as the ratio
+to the shipped gains on the same subject, averaged over the training subjects (so every subject
+weighs the same). Constraints, each against the shipped gains on the same subject, seed and targets
+(common random numbers: every candidate meets the same simulated person, the same motor noise and
+sensor noise, so a difference between candidates is the gains' and not the draw's):
 
-Search: a seeded (1 + lambda) evolution strategy on the log of the reachable gains (15 entries) and,
-unless ``--no-pd``, of scheme A's derivative gain kd (one common factor) and its filter frequency,
-step size halved after a generation without improvement; deterministic given ``--seed``. Every
-evaluated candidate is written to the state file (JSON) at once, so an interrupted run resumes where
-it stopped (the candidate sequence is regenerated from the seed and evaluated ones are looked up).
-Finally the best feasible gains and the shipped ones are evaluated on the held-out subject.
+* the safety limits are never hit: no cycle in hold (a wrench above ``safety.max_wrench_*``, a
+  saturated sensor or a tracking error latches hold) and no cycle in which the reference generator's
+  position / velocity / acceleration limiter clipped a joint;
+* every target touched (during the search: no fewer than the shipped gains touch in the short block);
+* task-space error (Table II, RMS) at most ``1 + error_margin`` (10 %) times the shipped one;
+* median joint jerk not above the shipped one.
+
+During the search the error and jerk bounds are tightened by ``search_margin`` (default 0.05: error
+<= 1.05 x, jerk <= 0.95 x) so that the gains keep some room on a subject they were not fitted to.
+A candidate that hits a safety limit or misses a target is rejected (objective 10 + violations); one
+that breaks the error or jerk bound is penalised in proportion to the excess (so the search can walk
+back into the feasible set). Every candidate's figures and verdict are kept (``history``).
+
+Parameters (log factors on the shipped gains, 8 with ``--pd``, 6 without): the mixing of the
+contributions of rows j1-j3 (forearm : upper, handle : upper) and of rows j4-j5 (handle : forearm),
+rows kept summing to the shipped row sum so that Γ̂ stays a torque estimate (comfort, eq. 6); the
+admittance of the joint groups j1-j3, j4-j5, j6-j7 (with ``--pd`` a factor on ``kp``, without on the
+rows of alpha: eq. 18 is linear in Γ̂); with ``--pd`` one common factor on ``kd`` and one on the
+filter frequency. Rows within a group share their mixing (16 moves of two subjects cannot identify 15
+free weights; the shipped table has the same structure).
+
+Search: Nelder-Mead (``scipy.optimize.minimize``; scipy is already a dependency) from the shipped gains
+with an initial simplex of step ``step`` in log space, oriented by a random rotation drawn from
+``--seed`` (the simulated person's seed is derived from the same seed), at most ``budget`` candidates.
+Deterministic given the seed. Every evaluation is written to the state file (JSON) at once, so an
+interrupted run resumes where it stopped (the search is replayed from the seed, evaluated candidates
+are looked up). Training evaluations use short blocks (``targets``, ``settle_s``); the best feasible
+candidate and the shipped gains are then validated on the held-out subject with all 8 targets and
+the full settle time, on ``repeats`` seeds the search never saw, paired per seed, each figure as a
+mean with its 95 % Student-t interval.
 """
 
 from __future__ import annotations
@@ -25,7 +48,8 @@ import hashlib
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +57,12 @@ import numpy as np
 from exo_ul8.config import ArmConfig, load_config
 from exo_ul8.errors import ExoError
 from services.estimator.core import REACH_MASK
+
+#: the protocol's settle time after each 3 s move (s), exo_sim.offline.run_offline's default
+FULL_SETTLE_S = 2.0
+#: held-out seeds are ``seed + HOLDOUT_SEED_OFFSET + k``: never a training seed
+HOLDOUT_SEED_OFFSET = 1000
+REJECTED = 10.0
 
 
 @dataclass(frozen=True)
@@ -45,7 +75,9 @@ class Evaluation:
     touched: int
     n_moves: int
     jerk_median: float         #: mean over joints of median |d³q/dt³| (rad/s³)
-    n_hold: int
+    n_hold: int                #: cycles in hold (a safety limit latched hold)
+    n_limited: int = 0         #: cycles in which the reference limiter clipped a joint
+    max_force_n: float = 0.0   #: largest cuff force (N), against safety.max_wrench_force
 
     @property
     def all_touched(self) -> bool:
@@ -54,30 +86,35 @@ class Evaluation:
 
 @dataclass(frozen=True)
 class Gains:
-    """What the search varies: ``alpha`` (7, 3), and scheme A's PD derivative gain ``kd`` (7,)
-    rad/(N·m) and its filter ``filter_hz`` (eq. 18) when ``--pd`` is given."""
+    """What the search varies: ``alpha`` (7, 3) and scheme A's PD (eq. 18): ``kp`` (7,) rad/s/(N·m),
+    ``kd`` (7,) rad/(N·m), ``filter_hz``."""
 
     alpha: np.ndarray
     kd: np.ndarray
     filter_hz: float
+    kp: np.ndarray | None = None
 
     def changes(self) -> dict:
-        return {"estimator.hyper_gains.alpha": np.asarray(self.alpha).tolist(),
-                "reference.pd.kd": np.asarray(self.kd).tolist(), "reference.pd.filter_hz": float(self.filter_hz)}
+        d = {"estimator.hyper_gains.alpha": np.asarray(self.alpha).tolist(),
+             "reference.pd.kd": np.asarray(self.kd).tolist(), "reference.pd.filter_hz": float(self.filter_hz)}
+        if self.kp is not None:
+            d["reference.pd.kp"] = np.asarray(self.kp).tolist()
+        return d
 
     def key(self) -> list:
-        return [np.round(self.alpha, 9).tolist(), np.round(self.kd, 12).tolist(), round(self.filter_hz, 9)]
+        kp = None if self.kp is None else np.round(self.kp, 9).tolist()
+        return [np.round(self.alpha, 9).tolist(), np.round(self.kd, 12).tolist(), round(self.filter_hz, 9), kp]
 
 
 def evaluate(cfg: ArmConfig, gains: Gains, subject: str, targets: list[int], seed: int,
-             arm: str = "right") -> Evaluation:
+             arm: str = "right", settle_s: float = FULL_SETTLE_S) -> Evaluation:
     """Run the protocol (scheme A) with ``gains`` and measure it."""
     from exo_analysis.metrics import point_segment_distance
     from exo_sim.offline import run_offline
     from exo_ul8.protocol import target_positions
 
     c = cfg.with_changes(gains.changes())
-    out = run_offline(c, arm, subject, targets=targets, scheme="A", seed=seed)
+    out = run_offline(c, arm, subject, targets=targets, scheme="A", seed=seed, settle_s=settle_s)
     pos = target_positions(arm)
     d2 = []
     for si, (a, b) in enumerate(zip(out["seg_from"], out["seg_to"], strict=True)):
@@ -89,25 +126,36 @@ def evaluate(cfg: ArmConfig, gains: Gains, subject: str, targets: list[int], see
         power_mw=float(sum(out["mean_power_W"].values()) * 1e3),
         power_per_sensor_mw={s: float(v * 1e3) for s, v in out["mean_power_W"].items()},
         task_error_m=err, touched=int(np.isfinite(out["touch_time_s"]).sum()), n_moves=len(out["touch_time_s"]),
-        jerk_median=float(np.mean(np.median(jerk, axis=0))), n_hold=int(out["n_hold"]))
+        jerk_median=float(np.mean(np.median(jerk, axis=0))), n_hold=int(out["n_hold"]),
+        n_limited=int(out.get("n_limited", 0)), max_force_n=float(max(out["max_force_N"].values())))
+
+
+def violations(e: Evaluation, ref: Evaluation, error_margin: float = 0.10,
+               jerk_margin: float = 0.0) -> list[str]:
+    """Every constraint of the module docstring that ``e`` breaks against ``ref`` (empty: feasible)."""
+    out = []
+    if e.n_hold > 0:
+        out.append(f"{e.n_hold} cycles in hold (a safety limit was hit)")
+    if e.n_limited > 0:
+        out.append(f"{e.n_limited} cycles with a reference limit clipping")
+    if e.touched < ref.touched:
+        out.append(f"{e.n_moves - e.touched} target(s) not touched (shipped: {ref.n_moves - ref.touched})")
+    if e.task_error_m > (1.0 + error_margin) * ref.task_error_m:
+        out.append(f"task error {e.task_error_m * 1e3:.1f} mm > {1 + error_margin:.2f} x "
+                   f"{ref.task_error_m * 1e3:.1f}")
+    if e.jerk_median > (1.0 - jerk_margin) * ref.jerk_median:
+        out.append(f"jerk {e.jerk_median:.3g} > {1 - jerk_margin:.2f} x shipped {ref.jerk_median:.3g}")
+    return out
 
 
 def feasible(e: Evaluation, ref: Evaluation, error_margin: float = 0.10) -> tuple[bool, str]:
-    """The constraints of the module docstring; (ok, why not)."""
-    if e.n_hold > 0:
-        return False, f"{e.n_hold} cycles in hold (a safety limit was hit)"
-    if not e.all_touched:
-        return False, f"{e.n_moves - e.touched} target(s) not touched"
-    if e.task_error_m > (1.0 + error_margin) * ref.task_error_m:
-        return False, (f"task error {e.task_error_m * 1e3:.1f} mm > {1 + error_margin:.2f} x "
-                       f"{ref.task_error_m * 1e3:.1f}")
-    if e.jerk_median > ref.jerk_median:
-        return False, f"jerk {e.jerk_median:.3g} > shipped {ref.jerk_median:.3g}"
-    return True, ""
+    """The constraints of the module docstring at their nominal bounds; (ok, the first reason why not)."""
+    v = violations(e, ref, error_margin)
+    return (not v), (v[0] if v else "")
 
 
-def _key(gains: Gains, subject: str, targets: list[int], seed: int) -> str:
-    return hashlib.sha1(json.dumps([gains.key(), subject, targets, seed]).encode()).hexdigest()[:16]
+def _key(gains: Gains, subject: str, targets: list[int], seed: int, settle_s: float) -> str:
+    return hashlib.sha1(json.dumps([gains.key(), subject, targets, seed, settle_s]).encode()).hexdigest()[:16]
 
 
 class State:
@@ -135,103 +183,258 @@ class State:
             tmp.replace(self.path)
 
 
-def fit_hyper(cfg: ArmConfig, train: list[str], holdout: str, *, seed: int = 1, generations: int = 6,
-              population: int = 4, targets: list[int] | None = None, holdout_targets: list[int] | None = None,
-              state_path: Path | None = None, progress=None, error_margin: float = 0.10, pd: bool = True) -> dict:
-    """The search of the module docstring; returns a dict with the best gains and the figures."""
-    targets = [1, 5] if targets is None else targets
-    holdout_targets = list(range(1, 9)) if holdout_targets is None else holdout_targets
-    g0 = Gains(np.asarray(cfg["estimator.hyper_gains.alpha"], dtype=float),
-               np.asarray(cfg["reference.pd.kd"], dtype=float), float(cfg["reference.pd.filter_hz"]))
-    mask = REACH_MASK & (g0.alpha > 0)
-    meta = {"train": train, "holdout": holdout, "seed": seed, "generations": generations, "population": population,
-            "targets": targets, "holdout_targets": holdout_targets, "start": g0.key(), "pd": pd}
-    state = State(state_path, meta)
-    n_total = len(train) * (1 + generations * population) + 2
-    done = [0]
+#: joint groups that share a mixing of the sensor contributions and an admittance factor
+GROUPS = ((0, 1, 2), (3, 4), (5, 6))
 
-    def ev(g: Gains, subject: str, tg: list[int]) -> Evaluation:
-        k = _key(g, subject, tg, seed)
+
+@dataclass(frozen=True)
+class Space:
+    """Parameter vector x (log factors, 0 = the shipped gains) -> :class:`Gains` (module docstring)."""
+
+    g0: Gains
+    pd: bool = True
+
+    @property
+    def names(self) -> list[str]:
+        n = ["mix j1-3 forearm:upper", "mix j1-3 handle:upper", "mix j4-5 handle:forearm",
+             "admittance j1-3", "admittance j4-5", "admittance j6-7"]
+        return n + (["kd", "filter_hz"] if self.pd else [])
+
+    @property
+    def dim(self) -> int:
+        return len(self.names)
+
+    def gains(self, x: np.ndarray) -> Gains:
+        x = np.asarray(x, dtype=float)
+        a0 = np.asarray(self.g0.alpha, dtype=float)
+        mask = REACH_MASK & (a0 > 0)
+        mix = np.zeros((7, 3))
+        mix[0:3, 1], mix[0:3, 2], mix[3:5, 2] = x[0], x[1], x[2]
+        a = np.where(mask, a0 * np.exp(np.clip(mix, -5, 5)), 0.0)
+        s0, s = a0.sum(axis=1), a.sum(axis=1)
+        a = a * np.where(s > 0, s0 / np.where(s > 0, s, 1.0), 0.0)[:, None]
+        scale = np.ones(7)
+        for gi, js in enumerate(GROUPS):
+            scale[list(js)] = math.exp(float(np.clip(x[3 + gi], -3, 3)))
+        kp0 = np.asarray(self.g0.kp, dtype=float)
+        if not self.pd:
+            return Gains(np.clip(a * scale[:, None], 0.0, 10.0), self.g0.kd, self.g0.filter_hz, kp0)
+        kd = np.clip(self.g0.kd * math.exp(float(np.clip(x[6], -5, 5))), 0.0, 10.0)
+        fh = float(np.clip(self.g0.filter_hz * math.exp(float(np.clip(x[7], -3, 3))), 0.2, 50.0))
+        return Gains(np.clip(a, 0.0, 10.0), kd, fh, np.clip(kp0 * scale, 0.0, 100.0))
+
+
+@dataclass
+class Candidate:
+    """One evaluated point of the search: its gains' figures per training subject and verdict."""
+
+    index: int
+    x: list[float]
+    objective: float                 #: mean power ratio + penalties (REJECTED + n for a rejection)
+    power_ratio: float               #: mean over training subjects of power / shipped power
+    feasible: bool                   #: within the search bounds on every training subject
+    why: str                         #: the violated constraints ("" if feasible)
+    per_subject: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _ratio(a: float, b: float) -> float:
+    return a / b if b > 0 else math.inf
+
+
+def _stat(values: list[float]) -> dict:
+    from exo_analysis.repeats import mean_ci
+
+    s = mean_ci(values)
+    return {"mean": s.mean, "lo": s.lo, "hi": s.hi, "n": s.n, "min": float(np.min(values)),
+            "max": float(np.max(values))}
+
+
+def fit_hyper(cfg: ArmConfig, train: list[str], holdout: str, *, seed: int = 1, budget: int = 60,
+              targets: list[int] | None = None, settle_s: float = 1.5,
+              holdout_targets: list[int] | None = None, repeats: int = 5,
+              state_path: Path | None = None, progress: Callable[[int, int], None] | None = None,
+              error_margin: float = 0.10, search_margin: float = 0.05, pd: bool = True,
+              step: float = 0.4) -> dict:
+    """The search and the held-out validation of the module docstring; returns a dict with the best
+    gains, every candidate (``history``) and the held-out figures (``validation``)."""
+    from scipy.optimize import minimize
+
+    targets = [2, 5, 7] if targets is None else list(targets)
+    holdout_targets = list(range(1, 9)) if holdout_targets is None else list(holdout_targets)
+    if budget < 1:
+        raise ExoError(f"--budget {budget}: at least one candidate is needed")
+    if repeats < 1:
+        raise ExoError(f"--repeats {repeats}: at least one held-out seed is needed")
+    g0 = Gains(np.asarray(cfg["estimator.hyper_gains.alpha"], dtype=float),
+               np.asarray(cfg["reference.pd.kd"], dtype=float), float(cfg["reference.pd.filter_hz"]),
+               np.asarray(cfg["reference.pd.kp"], dtype=float))
+    space = Space(g0, pd)
+    meta = {"train": train, "holdout": holdout, "seed": seed, "budget": budget, "targets": targets,
+            "settle_s": settle_s, "holdout_targets": holdout_targets, "repeats": repeats, "start": g0.key(),
+            "pd": pd, "step": step, "error_margin": error_margin, "search_margin": search_margin}
+    state = State(state_path, meta)
+    ho_seeds = [seed + HOLDOUT_SEED_OFFSET + k for k in range(repeats)]
+    n_total = [len(train) * (1 + budget) + 2 * repeats]
+    done = [0]
+    t_start = time.monotonic()
+
+    def ev(g: Gains, subject: str, tg: list[int], sd: int, settle: float) -> Evaluation:
+        k = _key(g, subject, tg, sd, settle)
         e = state.get(k)
         if e is None:
-            e = evaluate(cfg, g, subject, tg, seed)
+            e = evaluate(cfg, g, subject, tg, sd, settle_s=settle)
             state.put(k, e)
         done[0] += 1
         if progress is not None:
-            progress(done[0], n_total)
+            progress(done[0], n_total[0])
         return e
 
-    def score(g: Gains) -> tuple[float, bool, str]:
-        es = [ev(g, s, targets) for s in train]
-        for s, e in zip(train, es, strict=True):
-            f, w = feasible(e, refs[s], error_margin)
-            if not f:
-                return float(np.mean([e.power_mw for e in es])), False, f"{s}: {w}"
-        return float(np.mean([e.power_mw for e in es])), True, ""
+    refs = {s: ev(g0, s, targets, seed, settle_s) for s in train}
+    history: list[Candidate] = []
+    cache: dict[str, Candidate] = {}
 
-    refs = {s: ev(g0, s, targets) for s in train}
-    best, best_p = g0, float(np.mean([refs[s].power_mw for s in train]))
-    shipped_p = best_p
+    def objective(x: np.ndarray) -> float:
+        g = space.gains(x)
+        ck = json.dumps(g.key())
+        if ck in cache:  # Nelder-Mead may ask for the same point twice
+            return cache[ck].objective
+        if len(history) >= budget:
+            return REJECTED * 10
+        per, ratios, pen, why, rejected = {}, [], 0.0, [], 0
+        for s in train:
+            e, r = ev(g, s, targets, seed, settle_s), refs[s]
+            v = violations(e, r, error_margin - search_margin, search_margin)
+            pr, er, jr = _ratio(e.power_mw, r.power_mw), _ratio(e.task_error_m, r.task_error_m), \
+                _ratio(e.jerk_median, r.jerk_median)
+            per[s] = {"power_mw": e.power_mw, "power_ratio": pr, "error_ratio": er, "jerk_ratio": jr,
+                      "touched": f"{e.touched}/{e.n_moves}", "n_hold": e.n_hold, "n_limited": e.n_limited}
+            ratios.append(pr)
+            rejected += int(e.n_hold > 0) + int(e.n_limited > 0) + int(e.touched < r.touched)
+            pen += 20.0 * max(0.0, er - (1.0 + error_margin - search_margin))
+            pen += 5.0 * max(0.0, jr - (1.0 - search_margin))
+            why += [f"{s}: {w}" for w in v]
+        p = float(np.mean(ratios))
+        obj = REJECTED + rejected if rejected else p + pen
+        c = Candidate(len(history), [round(float(v), 6) for v in x], obj, p, not why, "; ".join(why), per)
+        history.append(c)
+        cache[ck] = c
+        return obj
+
+    dim = space.dim
+    x0 = np.zeros(dim)
     rng = np.random.default_rng(seed)
-    sigma = 0.4
-    history = []
-    for gen in range(generations):
-        improved = False
-        for _ in range(population):
-            step = np.exp(sigma * rng.standard_normal(g0.alpha.shape))
-            alpha = np.where(mask, np.clip(best.alpha * step, 0.0, 10.0), 0.0)
-            kd, fh = best.kd, best.filter_hz
-            if pd:
-                kd = np.clip(best.kd * math.exp(sigma * rng.standard_normal()), 0.0, 10.0)
-                fh = float(np.clip(best.filter_hz * math.exp(0.5 * sigma * rng.standard_normal()), 0.5, 20.0))
-            cand = Gains(alpha, kd, fh)
-            p, ok, why = score(cand)
-            history.append({"generation": gen, "power_mw": p, "feasible": ok, "why": why})
-            if ok and p < best_p:
-                best, best_p, improved = cand, p, True
-        if not improved:
-            sigma *= 0.5
-    ho_ship = ev(g0, holdout, holdout_targets)
-    ho_best = ev(best, holdout, holdout_targets)
-    ok_ho, why_ho = feasible(ho_best, ho_ship, error_margin)
-    return {"gains": best, "gains_shipped": g0, "train_power_mw": best_p, "train_power_shipped_mw": shipped_p,
-            "holdout": holdout, "holdout_shipped": ho_ship, "holdout_tuned": ho_best,
-            "holdout_feasible": ok_ho, "holdout_why": why_ho,
-            "holdout_power_change": ho_best.power_mw / ho_ship.power_mw - 1.0, "history": history,
-            "n_evaluations": done[0]}
+    rot, _ = np.linalg.qr(rng.standard_normal((dim, dim)))
+    simplex = np.vstack([x0, x0 + step * rot.T])
+    objective(x0)  # the shipped gains are candidate 0 (outside the tightened jerk bound by construction)
+    minimize(objective, x0, method="Nelder-Mead",
+             options={"initial_simplex": simplex, "maxfev": budget + dim + 1, "xatol": 0.01, "fatol": 1e-3})
+    n_total[0] = len(train) * (1 + len(history)) + 2 * repeats
+    feas = [c for c in history if c.feasible]
+    # no candidate within the tightened bounds: the shipped gains (candidate 0) are the answer
+    best_c = min(feas, key=lambda c: c.power_ratio) if feas else history[0]
+    best = space.gains(np.array(best_c.x))
+    # validation on the held-out subject: all targets, full settle, seeds the search never saw
+    pairs = [(ev(g0, holdout, holdout_targets, sd, FULL_SETTLE_S), ev(best, holdout, holdout_targets, sd,
+                                                                      FULL_SETTLE_S)) for sd in ho_seeds]
+    validation = {
+        "seeds": ho_seeds,
+        "power_change": _stat([t.power_mw / s.power_mw - 1.0 for s, t in pairs]),
+        "error_ratio": _stat([t.task_error_m / s.task_error_m for s, t in pairs]),
+        "jerk_ratio": _stat([t.jerk_median / s.jerk_median for s, t in pairs]),
+        "shipped_power_mw": _stat([s.power_mw for s, _ in pairs]),
+        "tuned_power_mw": _stat([t.power_mw for _, t in pairs]),
+        "shipped_error_mm": _stat([s.task_error_m * 1e3 for s, _ in pairs]),
+        "tuned_error_mm": _stat([t.task_error_m * 1e3 for _, t in pairs]),
+        "per_sensor_shipped_mw": {k: float(np.mean([s.power_per_sensor_mw[k] for s, _ in pairs]))
+                                  for k in pairs[0][0].power_per_sensor_mw},
+        "per_sensor_tuned_mw": {k: float(np.mean([t.power_per_sensor_mw[k] for _, t in pairs]))
+                                for k in pairs[0][1].power_per_sensor_mw},
+        "touched_shipped": [sum(s.touched for s, _ in pairs), sum(s.n_moves for s, _ in pairs)],
+        "touched_tuned": [sum(t.touched for _, t in pairs), sum(t.n_moves for _, t in pairs)],
+        "hold_cycles_tuned": sum(t.n_hold for _, t in pairs),
+        "limited_cycles_tuned": sum(t.n_limited for _, t in pairs),
+        "max_force_n_tuned": max(t.max_force_n for _, t in pairs),
+        "pairs": [{"seed": sd, "shipped": asdict(s), "tuned": asdict(t)} for sd, (s, t) in zip(ho_seeds, pairs,
+                                                                                              strict=True)],
+    }
+    pc, er, jr = validation["power_change"], validation["error_ratio"], validation["jerk_ratio"]
+    why = []
+    if not (er["mean"] <= 1.0 + error_margin):
+        why.append(f"mean task error ratio {er['mean']:.3f} > {1 + error_margin:.2f}")
+    if not (jr["mean"] <= 1.0):
+        why.append(f"mean jerk ratio {jr['mean']:.3f} > 1")
+    if validation["touched_tuned"][0] < validation["touched_tuned"][1]:
+        why.append("not every target touched")
+    if validation["hold_cycles_tuned"] or validation["limited_cycles_tuned"]:
+        why.append("a safety or reference limit was hit")
+    validation["within_constraints"] = not why
+    validation["why"] = "; ".join(why)
+    validation["goal_met"] = bool(not why and math.isfinite(pc["hi"]) and pc["hi"] <= -0.20) or \
+        bool(not why and repeats == 1 and pc["mean"] <= -0.20)
+    return {"gains": best, "gains_shipped": g0, "space": space.names, "best": best_c.to_dict(),
+            "train_power_ratio": best_c.power_ratio, "holdout": holdout, "validation": validation,
+            "history": [c.to_dict() for c in history], "n_candidates": len(history),
+            "n_feasible": len(feas), "n_evaluations": done[0], "wall_s": time.monotonic() - t_start}
 
 
 def toml_snippet(g: Gains, note: str, pd: bool = True) -> str:
     rows = ",\n".join("  [" + ", ".join(f"{x:.4g}" for x in r) + "]" for r in np.asarray(g.alpha))
     out = f"# {note}\n[estimator.hyper_gains]\nalpha = [\n{rows},\n]\n"
     if pd:
-        out += ("\n[reference.pd]\nkd = [" + ", ".join(f"{x:.4g}" for x in g.kd) + "]\n"
+        kp = "" if g.kp is None else "kp = [" + ", ".join(f"{x:.4g}" for x in g.kp) + "]\n"
+        out += ("\n[reference.pd]\n" + kp + "kd = [" + ", ".join(f"{x:.4g}" for x in g.kd) + "]\n"
                 f"filter_hz = {g.filter_hz:.4g}\n")
+    return out
+
+
+def _ints(s: str, flag: str) -> list[int]:
+    try:
+        out = [int(x) for x in s.split(",") if x.strip()]
+    except ValueError:
+        raise ExoError(f"{flag} {s!r}: expected target numbers like 2,5,7") from None
+    bad = [i for i in out if not 1 <= i <= 8]
+    if not out or bad:
+        raise ExoError(f"{flag} {s!r}: target numbers are 1..8")
     return out
 
 
 def add_hyper_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None, help="TOML config (default: deploy/config/default.toml if present)")
     p.add_argument("--subjects", default="S1,S2", help="training subjects (default S1,S2)")
-    p.add_argument("--holdout", default="S3", help="held-out subject for the final comparison (default S3)")
-    p.add_argument("--out", default=None, help="write the [estimator.hyper_gains] TOML snippet here")
+    p.add_argument("--holdout", default="S3", help="held-out subject for the validation (default S3)")
+    p.add_argument("--out", default=None, help="write the TOML snippet here")
     p.add_argument("--seed", type=int, default=1, help="search and simulated-person seed (default 1)")
-    p.add_argument("--generations", type=int, default=6)
-    p.add_argument("--population", type=int, default=4)
-    p.add_argument("--targets", default="1,5", help="targets of a training evaluation (default 1,5)")
+    p.add_argument("--budget", type=int, default=60, help="most candidates the search evaluates (default 60)")
+    p.add_argument("--targets", default="2,5,7", help="targets of a training evaluation (default 2,5,7)")
+    p.add_argument("--settle", type=float, default=1.5,
+                   help="settle time after each move in training evaluations, s (default 1.5; validation 2.0)")
     p.add_argument("--holdout-targets", default="1,2,3,4,5,6,7,8")
+    p.add_argument("--repeats", type=int, default=5, help="held-out seeds for the validation (default 5)")
     p.add_argument("--state", default=None, help="state file for resuming (default: tune_hyper_state.json)")
-    p.add_argument("--no-pd", action="store_true", help="keep scheme A's PD (kd, filter_hz) as configured")
+    p.add_argument("--pd", action=argparse.BooleanOptionalAction, default=True,
+                   help="also tune scheme A's PD (kp per joint group, kd, filter_hz); --no-pd: alpha only")
     p.add_argument("--json", action="store_true")
+
+
+def _fmt_stat(d: dict, scale: float = 1.0, spec: str = ".1f", pct: bool = False) -> str:
+    f = (lambda v: f"{v * 100:+{spec}} %") if pct else (lambda v: format(v * scale, spec))
+    if d["n"] < 2 or not math.isfinite(d["lo"]):
+        return f(d["mean"])
+    return f"{f(d['mean'])} [{f(d['lo'])}, {f(d['hi'])}]"
 
 
 def run_hyper(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from exo_runtime.cli import print_table
     from exo_runtime.launcher import default_config_path
 
     console = Console(stderr=True, width=120)
+    t0 = time.monotonic()
     try:
         cfg = load_config(args.config or default_config_path()).arm("right")
         train = [s.strip().upper() for s in args.subjects.split(",") if s.strip()]
@@ -242,43 +445,66 @@ def run_hyper(args: argparse.Namespace) -> int:
             get_subject(s)
         if holdout in train:
             raise ExoError(f"--holdout {holdout} is also a training subject ({train})")
-        targets = [int(x) for x in args.targets.split(",")]
-        ho_targets = [int(x) for x in args.holdout_targets.split(",")]
+        if not train:
+            raise ExoError("--subjects: at least one training subject is needed")
+        if not args.settle > 0:
+            raise ExoError(f"--settle {args.settle}: must be > 0 s")
+        targets = _ints(args.targets, "--targets")
+        ho_targets = _ints(args.holdout_targets, "--holdout-targets")
         state = Path(args.state or "tune_hyper_state.json")
-        t0 = time.monotonic()
         with Progress(TextColumn("tune hyper"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                       console=console) as prog:
             task = prog.add_task("eval", total=1)
-            res = fit_hyper(cfg, train, holdout, seed=args.seed, generations=args.generations,
-                            population=args.population, targets=targets, holdout_targets=ho_targets,
+            res = fit_hyper(cfg, train, holdout, seed=args.seed, budget=args.budget, targets=targets,
+                            settle_s=args.settle, holdout_targets=ho_targets, repeats=args.repeats,
                             state_path=state, progress=lambda k, n: prog.update(task, completed=k, total=n),
-                            pd=not args.no_pd)
+                            pd=args.pd)
     except (ExoError, ValueError) as e:
         console.print(f"[red]exo tune hyper:[/] {e}", soft_wrap=True)
         return 2
-    ship, tuned = res["holdout_shipped"], res["holdout_tuned"]
+    v = res["validation"]
     note = (f"exo tune hyper --subjects {','.join(train)} --holdout {holdout} --seed {args.seed}: held-out power "
-            f"{ship.power_mw:.1f} -> {tuned.power_mw:.1f} mW ({res['holdout_power_change']:+.1%})")
-    snippet = toml_snippet(res["gains"], note, pd=not args.no_pd)
-    if args.json:
-        g = res["gains"]
-        print(json.dumps({"alpha": g.alpha.tolist(), "kd": g.kd.tolist(), "filter_hz": g.filter_hz,
-                          "train_power_mw": res["train_power_mw"],
-                          "train_power_shipped_mw": res["train_power_shipped_mw"],
-                          "holdout_shipped": asdict(ship), "holdout_tuned": asdict(tuned),
-                          "holdout_feasible": res["holdout_feasible"], "holdout_why": res["holdout_why"],
-                          "holdout_power_change": res["holdout_power_change"]}, indent=1))
-    else:
-        print(snippet)
-        for name, e in (("shipped", ship), ("tuned", tuned)):
-            console.print(f"held-out {holdout} {name}: power {e.power_mw:.1f} mW "
-                          f"({', '.join(f'{k} {v:.1f}' for k, v in e.power_per_sensor_mw.items())}), "
-                          f"task error {e.task_error_m * 1e3:.1f} mm, touched {e.touched}/{e.n_moves}, "
-                          f"jerk {e.jerk_median:.3g} rad/s³, hold cycles {e.n_hold}")
-        console.print(f"training power {res['train_power_shipped_mw']:.1f} -> {res['train_power_mw']:.1f} mW; "
-                      f"held-out within constraints: {res['holdout_feasible']} {res['holdout_why']}")
+            f"change {_fmt_stat(v['power_change'], pct=True)} over {len(v['seeds'])} seeds")
+    snippet = toml_snippet(res["gains"], note, pd=args.pd)
     if args.out:
         Path(args.out).write_text(snippet)
+    wall = time.monotonic() - t0
+    if args.json:
+        g = res["gains"]
+        print(json.dumps({"alpha": g.alpha.tolist(), "kp": None if g.kp is None else g.kp.tolist(),
+                          "kd": g.kd.tolist(), "filter_hz": g.filter_hz, "space": res["space"], "best": res["best"],
+                          "train_power_ratio": res["train_power_ratio"], "validation": v,
+                          "history": res["history"], "n_candidates": res["n_candidates"],
+                          "n_feasible": res["n_feasible"], "n_evaluations": res["n_evaluations"],
+                          "wall_s": wall}, indent=1))
+        return 0
+    print(snippet)
+    head = ["#", "power / shipped", "feasible", "why not", *[f"{s} err, jerk ratio" for s in train]]
+    rows = [[str(c["index"]), f"{c['power_ratio']:.3f}", "yes" if c["feasible"] else "no", c["why"] or "-",
+             *[f"{c['per_subject'][s]['error_ratio']:.3f}, {c['per_subject'][s]['jerk_ratio']:.3f}"
+               for s in train]] for c in res["history"]]
+    print_table(head, rows, f"candidates (training: {','.join(train)}, targets {args.targets}, "
+                f"settle {args.settle} s; bounds during the search: error <= 1.05 x, jerk <= 0.95 x)")
+    n = len(v["seeds"])
+    head = ["held-out " + holdout + f" ({n} seeds, 8 targets)", "shipped", "tuned", "tuned / shipped (95 % CI)"]
+    rows = [
+        ["mean power exchange (mW)", _fmt_stat(v["shipped_power_mw"]), _fmt_stat(v["tuned_power_mw"]),
+         _fmt_stat(v["power_change"], pct=True)],
+        ["per cuff upper / forearm / handle (mW)",
+         " / ".join(f"{x:.1f}" for x in v["per_sensor_shipped_mw"].values()),
+         " / ".join(f"{x:.1f}" for x in v["per_sensor_tuned_mw"].values()), ""],
+        ["task-space error RMS (mm)", _fmt_stat(v["shipped_error_mm"]), _fmt_stat(v["tuned_error_mm"]),
+         _fmt_stat(v["error_ratio"], spec=".3f") + f" (max {v['error_ratio']['max']:.3f})"],
+        ["median joint jerk", "", "", _fmt_stat(v["jerk_ratio"], spec=".3f") + f" (max {v['jerk_ratio']['max']:.3f})"],
+        ["targets touched", "{}/{}".format(*v["touched_shipped"]), "{}/{}".format(*v["touched_tuned"]), ""],
+        ["hold / limited cycles, max cuff force", "", f"{v['hold_cycles_tuned']} / {v['limited_cycles_tuned']}, "
+         f"{v['max_force_n_tuned']:.1f} N", ""],
+    ]
+    print_table(head, rows, "validation on the held-out subject, paired per seed")
+    console.print(f"training power ratio {res['train_power_ratio']:.3f} (best feasible of {res['n_feasible']} of "
+                  f"{res['n_candidates']} candidates); held-out within constraints: {v['within_constraints']} "
+                  f"{v['why']}; goal (-20 %, CI) met: {v['goal_met']}")
+    if args.out:
         console.print(f"wrote {args.out}")
-    console.print(f"{res['n_evaluations']} closed-loop evaluations, {time.monotonic() - t0:.0f} s; state {state}")
-    return 0 if math.isfinite(tuned.power_mw) else 1
+    console.print(f"{res['n_evaluations']} closed-loop evaluations, {wall:.0f} s wall; state {state}")
+    return 0

@@ -84,3 +84,42 @@ def test_ground_truth_message_and_key():
     # noise-free: differs from the measured wrench by the sensor noise only
     d = np.concatenate([s.wrench[k] - g.wrench[k] for k in s.wrench])
     assert 0 < np.abs(d).max() < 1.0
+
+
+def _paper_block(subject: str, scheme: str, err: float, powers: tuple, jerk: float, sd_deg: float):
+    rng = np.random.default_rng(0)
+    q = rng.standard_normal((200, 7))
+    q = q / q.std(axis=0) * math.radians(sd_deg)
+    return SimpleNamespace(
+        subject=subject, scheme=scheme, arm="right",
+        task_error=SimpleNamespace(rms_m=err / 4, sum_of_segment_ms_m=err),
+        power_mw=dict(zip(("upper", "forearm", "handle"), powers, strict=True)),
+        jerk_summary=lambda: {"median": np.full(7, jerk)}, targets=[], movement_time_s=10.0,
+        torque_rms_error_nm=None, q_movement_rad=q)
+
+
+def test_paper_comparison_states_each_finding_and_the_factor_two_cells():
+    from exo_analysis.repeats import paper_comparison, within_factor_two
+
+    assert within_factor_two(61.0, 122.0) and within_factor_two(244.0, 122.0) and not within_factor_two(60.0, 122.0)
+    assert not within_factor_two(math.nan, 1.0)
+    # like the paper: same error and jerk, B evens out forearm/handle, j3/j5 spread more under B
+    blocks = []
+    for s in ("S1", "S2", "S3"):
+        blocks += [_paper_block(s, "A", 0.070, (80.0, 150.0, 300.0), 10.0, 5.0),
+                   _paper_block(s, "B", 0.072, (80.0, 220.0, 230.0), 10.5, 8.0)]
+    c = paper_comparison(summarize(blocks))
+    assert [f["reproduced"] for f in c["findings"]] == [True, True, True, True]
+    assert c["within_factor_two"]["table2_sum_of_segment_ms"] == [6, 6]
+    assert c["within_factor_two"]["table2_rms"][0] < 6  # a quarter of the paper's: outside
+    assert c["within_factor_two"]["table3_forearm"][1] == 6
+    # unlike it: A jerks 2x, A already even, j3/j5 spread less under B
+    blocks = []
+    for s in ("S1", "S2", "S3"):
+        blocks += [_paper_block(s, "A", 0.070, (20.0, 100.0, 100.0), 20.0, 8.0),
+                   _paper_block(s, "B", 0.072, (20.0, 100.0, 200.0), 10.0, 5.0)]
+    c = paper_comparison(summarize(blocks))
+    assert [f["reproduced"] for f in c["findings"]] == [True, False, False, False]
+    assert c["within_factor_two"]["table3_upper"] == [0, 6]
+    md = "\n".join(render_markdown(summarize(blocks)))
+    assert "qualitative findings" in md and "**no**" in md and "Table III upper 0/6" in md

@@ -1,9 +1,12 @@
-"""exo tune hyper: constraints, determinism given the seed, resuming from the state file (the
-closed loop is replaced by a cheap known function here; the real one is exo_sim.offline, tested there)."""
+"""exo tune hyper: the parameter space, the constraints, determinism given the seed, resuming from the
+state file, recovery of known gains on a synthetic closed loop, the held-out validation over seeds
+(the closed loop is replaced by cheap known functions here; the real one is exo_sim.offline, tested
+there and in test_hyper_closed_loop below, marked slow)."""
 
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -13,66 +16,179 @@ from exo_ul8.config import load_config
 from exo_ul8.errors import ExoError
 
 CFG = load_config().arm("right")
+G0 = H.Gains(np.asarray(CFG["estimator.hyper_gains.alpha"], dtype=float), np.asarray(CFG["reference.pd.kd"]),
+             float(CFG["reference.pd.filter_hz"]), np.asarray(CFG["reference.pd.kp"], dtype=float))
+SPACE = H.Space(G0, pd=True)
+#: the known good point of the synthetic closed loop (log factors on the shipped gains)
+X_STAR = np.array([0.3, -0.2, 0.25, 0.5, 0.3, 0.2, -1.0, -0.3])
 
 
-def _fake_evaluate(calls: list):
-    def evaluate(cfg, gains, subject, targets, seed, arm="right"):
-        calls.append(subject)
-        a = float(np.sum(gains.alpha))
-        kd = float(np.mean(gains.kd))
-        # more gain = less power; jerk grows with kd only; hold above a total gain of 12 (a safety limit)
-        return H.Evaluation(power_mw=100.0 / a, power_per_sensor_mw={"upper": 1.0}, task_error_m=0.01,
-                            touched=4, n_moves=4, jerk_median=5.0 * kd / 0.001, n_hold=int(a > 12.0))
+def _coords(g: H.Gains) -> np.ndarray:
+    """The log factors of ``g`` on the shipped gains (inverse of Space.gains for the tests)."""
+    a, a0 = g.alpha, G0.alpha
+    return np.array([math.log(a[0, 1] / a[0, 0] / (a0[0, 1] / a0[0, 0])),
+                     math.log(a[0, 2] / a[0, 0] / (a0[0, 2] / a0[0, 0])),
+                     math.log(a[3, 2] / a[3, 1] / (a0[3, 2] / a0[3, 1])),
+                     math.log(g.kp[0] / G0.kp[0]), math.log(g.kp[3] / G0.kp[3]), math.log(g.kp[5] / G0.kp[5]),
+                     math.log(g.kd[0] / G0.kd[0]), math.log(g.filter_hz / G0.filter_hz)])
+
+
+def _quadratic_loop(calls: list, x_star: np.ndarray = X_STAR):
+    """Power is lowest at ``x_star`` (40 % below the shipped gains); error, jerk, targets as shipped,
+    slightly better the closer to x_star (so the shipped gains are outside the tightened search bounds
+    and the optimum inside them); the subject and seed shift the power a little (common random numbers)."""
+    def evaluate(cfg, gains, subject, targets, seed, arm="right", settle_s=2.0):
+        calls.append((subject, tuple(targets), seed, settle_s))
+        d2 = float(np.sum((_coords(gains) - x_star) ** 2))
+        p0 = 100.0 * (1.0 + 0.01 * (seed % 7)) * (1.2 if subject == "S2" else 1.0)
+        better = 0.9 + 0.1 * min(d2 / float(np.sum(x_star ** 2)), 1.5)
+        return H.Evaluation(power_mw=p0 * (0.6 + 0.4 * d2 / float(np.sum(x_star ** 2))),
+                            power_per_sensor_mw={"upper": 1.0, "forearm": 2.0, "handle": 3.0},
+                            task_error_m=0.02 * better, touched=len(targets), n_moves=len(targets),
+                            jerk_median=10.0 * better, n_hold=0)
     return evaluate
 
 
-def test_feasible_names_the_violated_constraint():
+def test_space_origin_is_the_shipped_gains_and_rows_keep_their_sum():
+    g = SPACE.gains(np.zeros(SPACE.dim))
+    assert np.allclose(g.alpha, G0.alpha) and np.allclose(g.kp, G0.kp) and np.allclose(g.kd, G0.kd)
+    assert g.filter_hz == pytest.approx(G0.filter_hz)
+    g = SPACE.gains(X_STAR)
+    assert np.allclose(g.alpha.sum(axis=1), G0.alpha.sum(axis=1))  # Γ̂ stays a torque estimate
+    assert np.all(g.alpha[3:, 0] == 0) and np.all(g.alpha[5:, 1] == 0)  # a sensor cannot feel these
+    assert np.allclose(_coords(g), X_STAR)
+    # without --pd only alpha moves; the admittance factors then scale alpha's rows
+    nopd = H.Space(G0, pd=False)
+    assert nopd.dim == 6
+    g = nopd.gains(X_STAR[:6])
+    assert np.array_equal(g.kp, G0.kp) and np.array_equal(g.kd, G0.kd) and g.filter_hz == G0.filter_hz
+    assert g.alpha[0].sum() == pytest.approx(G0.alpha[0].sum() * math.exp(0.5))
+
+
+def test_violations_name_every_broken_constraint():
     ref = H.Evaluation(10.0, {}, 0.010, 4, 4, 5.0, 0)
     assert H.feasible(ref, ref) == (True, "")
     assert "hold" in H.feasible(H.Evaluation(1.0, {}, 0.010, 4, 4, 5.0, 3), ref)[1]
+    assert "limit" in H.feasible(H.Evaluation(1.0, {}, 0.010, 4, 4, 5.0, 0, n_limited=2), ref)[1]
     assert "not touched" in H.feasible(H.Evaluation(1.0, {}, 0.010, 3, 4, 5.0, 0), ref)[1]
     assert "task error" in H.feasible(H.Evaluation(1.0, {}, 0.0111, 4, 4, 5.0, 0), ref)[1]
     assert H.feasible(H.Evaluation(1.0, {}, 0.0109, 4, 4, 5.0, 0), ref)[0]
     assert "jerk" in H.feasible(H.Evaluation(1.0, {}, 0.010, 4, 4, 5.01, 0), ref)[1]
+    assert len(H.violations(H.Evaluation(1.0, {}, 0.02, 3, 4, 6.0, 1), ref)) == 4
+    # the tightened search bounds
+    assert H.violations(H.Evaluation(1.0, {}, 0.0106, 4, 4, 5.0, 0), ref, 0.05, 0.05)
+    assert not H.violations(H.Evaluation(1.0, {}, 0.0104, 4, 4, 4.7, 0), ref, 0.05, 0.05)
+    # a short search block the shipped gains do not finish either: no fewer touched than shipped
+    short = H.Evaluation(10.0, {}, 0.010, 3, 4, 5.0, 0)
+    assert not H.violations(H.Evaluation(1.0, {}, 0.010, 3, 4, 5.0, 0), short)
+    assert H.violations(H.Evaluation(1.0, {}, 0.010, 2, 4, 5.0, 0), short)
 
 
-def test_search_is_deterministic_lowers_power_and_resumes(tmp_path, monkeypatch):
+def test_synthetic_loop_recovers_the_known_gains_and_validates_on_fresh_seeds(monkeypatch):
     calls: list = []
-    monkeypatch.setattr(H, "evaluate", _fake_evaluate(calls))
+    monkeypatch.setattr(H, "evaluate", _quadratic_loop(calls))
+    res = H.fit_hyper(CFG, ["S1", "S2"], "S3", seed=3, budget=700, repeats=4)
+    assert np.allclose(_coords(res["gains"]), X_STAR, atol=0.05), _coords(res["gains"])
+    assert res["train_power_ratio"] == pytest.approx(0.6, abs=0.01)
+    v = res["validation"]
+    assert v["within_constraints"] and v["goal_met"]
+    assert v["power_change"]["mean"] == pytest.approx(-0.4, abs=0.01)
+    pc = v["power_change"]
+    assert pc["n"] == 4 and pc["lo"] <= pc["mean"] <= pc["hi"]
+    # training on the short blocks with the training seed only; validation on 8 targets, full settle,
+    # seeds the search never saw
+    train_seeds = {sd for s, _, sd, _ in calls if s != "S3"}
+    ho = [c for c in calls if c[0] == "S3"]
+    assert train_seeds == {3}
+    assert {sd for _, _, sd, _ in ho} == set(v["seeds"]) and not train_seeds & set(v["seeds"])
+    assert all(tg == tuple(range(1, 9)) and st == H.FULL_SETTLE_S for _, tg, _, st in ho)
+    # every candidate is reported with its verdict
+    assert len(res["history"]) == res["n_candidates"] <= 700
+    assert all({"objective", "power_ratio", "feasible", "why", "per_subject"} <= set(c) for c in res["history"])
+    assert not res["history"][0]["feasible"] and "jerk" in res["history"][0]["why"]  # shipped: tightened bound
+
+
+def test_constraints_bound_the_answer_and_limits_are_never_crossed(monkeypatch):
+    """Power falls with the shoulder admittance without end; the jerk rises with it and with kd, so
+    only a lower kd leaves room below the tightened jerk bound (0.95 x shipped): exp(a) + 0.5 kd/kd0 <=
+    1.425, i.e. a <= 0.35; a safety limit latches hold above a = 0.8."""
+    def evaluate(cfg, gains, subject, targets, seed, arm="right", settle_s=2.0):
+        a, k = math.log(gains.kp[0] / G0.kp[0]), gains.kd[0] / G0.kd[0]
+        return H.Evaluation(power_mw=100.0 * math.exp(-a), power_per_sensor_mw={"upper": 1.0},
+                            task_error_m=0.02, touched=len(targets), n_moves=len(targets),
+                            jerk_median=10.0 * (math.exp(a) + 0.5 * k) / 1.5, n_hold=int(a > 0.8))
+    monkeypatch.setattr(H, "evaluate", evaluate)
+    res = H.fit_hyper(CFG, ["S1"], "S3", seed=1, budget=150, repeats=2)
+    g = res["gains"]
+    a = math.log(g.kp[0] / G0.kp[0])
+    assert 0.2 < a and math.exp(a) + 0.5 * g.kd[0] / G0.kd[0] <= 1.425 + 1e-9
+    for c in res["history"]:  # a hold (safety limit) is a rejection, never an answer
+        if c["per_subject"]["S1"]["n_hold"]:
+            assert c["objective"] >= H.REJECTED and not c["feasible"]
+    assert res["validation"]["hold_cycles_tuned"] == 0 and res["validation"]["within_constraints"]
+
+
+def test_search_is_deterministic_given_the_seed_and_resumes(tmp_path, monkeypatch):
+    calls: list = []
+    monkeypatch.setattr(H, "evaluate", _quadratic_loop(calls))
     state = tmp_path / "state.json"
-    kw = dict(seed=3, generations=4, population=3, state_path=state)
-    a = H.fit_hyper(CFG, ["S1", "S2"], "S3", **kw)
+    kw = dict(seed=5, budget=25, repeats=2)
+    a = H.fit_hyper(CFG, ["S1", "S2"], "S3", state_path=state, **kw)
     n_first = len(calls)
-    assert a["holdout_feasible"] and a["holdout_power_change"] < -0.05
-    assert float(np.sum(a["gains"].alpha)) <= 12.0  # never past the "safety limit"
-    # resumed: every evaluation comes from the state file
-    b = H.fit_hyper(CFG, ["S1", "S2"], "S3", **kw)
+    b = H.fit_hyper(CFG, ["S1", "S2"], "S3", state_path=state, **kw)  # resumed: nothing re-evaluated
     assert len(calls) == n_first
-    assert np.array_equal(a["gains"].alpha, b["gains"].alpha)
+    assert np.array_equal(a["gains"].alpha, b["gains"].alpha) and a["history"] == b["history"]
+    # an interrupted run: keep only the first half of the state file, the rest is evaluated again
+    d = json.loads(state.read_text())
+    keys = list(d["evals"])
+    d["evals"] = {k: d["evals"][k] for k in keys[: len(keys) // 2]}
+    state.write_text(json.dumps(d))
+    calls.clear()
+    c = H.fit_hyper(CFG, ["S1", "S2"], "S3", state_path=state, **kw)
+    assert 0 < len(calls) < n_first and c["history"] == a["history"]
     # same seed without a state file: same answer; another seed: another path
-    c = H.fit_hyper(CFG, ["S1", "S2"], "S3", seed=3, generations=4, population=3)
-    assert np.array_equal(a["gains"].alpha, c["gains"].alpha)
-    d = H.fit_hyper(CFG, ["S1", "S2"], "S3", seed=4, generations=4, population=3)
-    assert not np.array_equal(a["gains"].alpha, d["gains"].alpha)
-    # gains a sensor cannot feel stay zero
-    assert np.all(a["gains"].alpha[3:, 0] == 0) and np.all(a["gains"].alpha[5:, 1] == 0)
+    calls.clear()
+    assert H.fit_hyper(CFG, ["S1", "S2"], "S3", **kw)["history"] == a["history"]
+    other = H.fit_hyper(CFG, ["S1", "S2"], "S3", seed=6, budget=25, repeats=2)
+    assert other["history"] != a["history"]
     snippet = H.toml_snippet(a["gains"], "test")
-    assert "[estimator.hyper_gains]" in snippet and "[reference.pd]" in snippet
+    assert "[estimator.hyper_gains]" in snippet and "[reference.pd]" in snippet and "kp = [" in snippet
 
 
 def test_state_of_another_run_is_refused(tmp_path, monkeypatch):
-    monkeypatch.setattr(H, "evaluate", _fake_evaluate([]))
+    monkeypatch.setattr(H, "evaluate", _quadratic_loop([]))
     state = tmp_path / "state.json"
-    H.fit_hyper(CFG, ["S1"], "S3", seed=1, generations=1, population=1, state_path=state)
+    H.fit_hyper(CFG, ["S1"], "S3", seed=1, budget=2, repeats=1, state_path=state)
     assert json.loads(state.read_text())["meta"]["seed"] == 1
     with pytest.raises(ExoError, match="another run"):
-        H.fit_hyper(CFG, ["S1"], "S3", seed=2, generations=1, population=1, state_path=state)
+        H.fit_hyper(CFG, ["S1"], "S3", seed=2, budget=2, repeats=1, state_path=state)
 
 
-def test_cli_refuses_a_holdout_that_is_trained_on(capsys):
+def test_cli_errors(capsys, tmp_path):
     from exo_runtime.cli import main
 
-    assert main(["tune", "hyper", "--subjects", "S1,S3", "--holdout", "S3"]) == 2
+    st = str(tmp_path / "s.json")
+    assert main(["tune", "hyper", "--subjects", "S1,S3", "--holdout", "S3", "--state", st]) == 2
     assert "also a training subject" in capsys.readouterr().err
-    assert main(["tune", "hyper", "--subjects", "S9"]) == 2
+    assert main(["tune", "hyper", "--subjects", "S9", "--state", st]) == 2
     assert "sim.subject" in capsys.readouterr().err
+    assert main(["tune", "hyper", "--targets", "0,9", "--state", st]) == 2
+    assert "1..8" in capsys.readouterr().err
+    assert main(["tune", "hyper", "--budget", "0", "--state", st]) == 2
+    assert "--budget" in capsys.readouterr().err
+
+
+def test_cli_prints_candidates_and_the_validation(capsys, tmp_path, monkeypatch):
+    from exo_runtime.cli import main
+
+    monkeypatch.setattr(H, "evaluate", _quadratic_loop([]))
+    out = tmp_path / "gains.toml"
+    assert main(["tune", "hyper", "--budget", "12", "--repeats", "3", "--state", str(tmp_path / "s.json"),
+                 "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "candidates" in text and "validation on the held-out subject" in text and "95 % CI" in text
+    assert "[reference.pd]" in out.read_text()
+    assert main(["tune", "hyper", "--budget", "12", "--repeats", "3", "--state", str(tmp_path / "s.json"),
+                 "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["validation"]["power_change"]["n"] == 3 and len(d["history"]) == d["n_candidates"]
