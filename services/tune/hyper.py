@@ -22,7 +22,9 @@ A candidate that hits a safety limit or misses a target is rejected (objective 1
 that breaks the error or jerk bound is penalised in proportion to the excess (so the search can walk
 back into the feasible set). Every candidate's figures and verdict are kept (``history``).
 
-Parameters (log factors on the shipped gains, 8 with ``--pd``, 6 without): the mixing of the
+Parameters (log factors on the shipped gains, 8 with ``--pd``, 6 without; inside the trust region
+:data:`BOUNDS`: at most 2x or 1/2 the shipped admittance of a joint group, since a larger change of the
+feel is a design decision and the first run, unbounded, drove S3's elbow into its limit at 3.2x): the mixing of the
 contributions of rows j1-j3 (forearm : upper, handle : upper) and of rows j4-j5 (handle : forearm),
 rows kept summing to the shipped row sum so that Γ̂ stays a torque estimate (comfort, eq. 6); the
 admittance of the joint groups j1-j3, j4-j5, j6-j7 (with ``--pd`` a factor on ``kp``, without on the
@@ -78,6 +80,7 @@ class Evaluation:
     n_hold: int                #: cycles in hold (a safety limit latched hold)
     n_limited: int = 0         #: cycles in which the reference limiter clipped a joint
     max_force_n: float = 0.0   #: largest cuff force (N), against safety.max_wrench_force
+    limit_margin_deg: float = math.nan  #: closest approach of q_ref to a joint limit (deg)
 
     @property
     def all_touched(self) -> bool:
@@ -111,10 +114,13 @@ def evaluate(cfg: ArmConfig, gains: Gains, subject: str, targets: list[int], see
     """Run the protocol (scheme A) with ``gains`` and measure it."""
     from exo_analysis.metrics import point_segment_distance
     from exo_sim.offline import run_offline
+    from exo_ul8.model import ArmModel
     from exo_ul8.protocol import target_positions
 
     c = cfg.with_changes(gains.changes())
     out = run_offline(c, arm, subject, targets=targets, scheme="A", seed=seed, settle_s=settle_s)
+    model = ArmModel.load(arm)
+    margin = float(np.degrees(min(np.min(out["q_ref"] - model.q_min), np.min(model.q_max - out["q_ref"]))))
     pos = target_positions(arm)
     d2 = []
     for si, (a, b) in enumerate(zip(out["seg_from"], out["seg_to"], strict=True)):
@@ -127,7 +133,8 @@ def evaluate(cfg: ArmConfig, gains: Gains, subject: str, targets: list[int], see
         power_per_sensor_mw={s: float(v * 1e3) for s, v in out["mean_power_W"].items()},
         task_error_m=err, touched=int(np.isfinite(out["touch_time_s"]).sum()), n_moves=len(out["touch_time_s"]),
         jerk_median=float(np.mean(np.median(jerk, axis=0))), n_hold=int(out["n_hold"]),
-        n_limited=int(out.get("n_limited", 0)), max_force_n=float(max(out["max_force_N"].values())))
+        n_limited=int(out.get("n_limited", 0)), max_force_n=float(max(out["max_force_N"].values())),
+        limit_margin_deg=margin)
 
 
 def violations(e: Evaluation, ref: Evaluation, error_margin: float = 0.10,
@@ -185,6 +192,10 @@ class State:
 
 #: joint groups that share a mixing of the sensor contributions and an admittance factor
 GROUPS = ((0, 1, 2), (3, 4), (5, 6))
+#: trust region (log factors on the shipped gains): mixing e^-2..e^2, admittance per group 1/2..2,
+#: kd down freely (e^-5) and up to 2x, filter frequency 1/3..3x
+BOUNDS = {"mix": (-2.0, 2.0), "admittance": (-math.log(2.0), math.log(2.0)), "kd": (-5.0, math.log(2.0)),
+          "filter_hz": (-math.log(3.0), math.log(3.0))}
 
 
 @dataclass(frozen=True)
@@ -210,17 +221,17 @@ class Space:
         mask = REACH_MASK & (a0 > 0)
         mix = np.zeros((7, 3))
         mix[0:3, 1], mix[0:3, 2], mix[3:5, 2] = x[0], x[1], x[2]
-        a = np.where(mask, a0 * np.exp(np.clip(mix, -5, 5)), 0.0)
+        a = np.where(mask, a0 * np.exp(np.clip(mix, *BOUNDS["mix"])), 0.0)
         s0, s = a0.sum(axis=1), a.sum(axis=1)
         a = a * np.where(s > 0, s0 / np.where(s > 0, s, 1.0), 0.0)[:, None]
         scale = np.ones(7)
         for gi, js in enumerate(GROUPS):
-            scale[list(js)] = math.exp(float(np.clip(x[3 + gi], -3, 3)))
+            scale[list(js)] = math.exp(float(np.clip(x[3 + gi], *BOUNDS["admittance"])))
         kp0 = np.asarray(self.g0.kp, dtype=float)
         if not self.pd:
             return Gains(np.clip(a * scale[:, None], 0.0, 10.0), self.g0.kd, self.g0.filter_hz, kp0)
-        kd = np.clip(self.g0.kd * math.exp(float(np.clip(x[6], -5, 5))), 0.0, 10.0)
-        fh = float(np.clip(self.g0.filter_hz * math.exp(float(np.clip(x[7], -3, 3))), 0.2, 50.0))
+        kd = np.clip(self.g0.kd * math.exp(float(np.clip(x[6], *BOUNDS["kd"]))), 0.0, 10.0)
+        fh = float(np.clip(self.g0.filter_hz * math.exp(float(np.clip(x[7], *BOUNDS["filter_hz"]))), 0.01, 1000.0))
         return Gains(np.clip(a, 0.0, 10.0), kd, fh, np.clip(kp0 * scale, 0.0, 100.0))
 
 
@@ -357,6 +368,10 @@ def fit_hyper(cfg: ArmConfig, train: list[str], holdout: str, *, seed: int = 1, 
         "hold_cycles_tuned": sum(t.n_hold for _, t in pairs),
         "limited_cycles_tuned": sum(t.n_limited for _, t in pairs),
         "max_force_n_tuned": max(t.max_force_n for _, t in pairs),
+        "max_force_n_shipped": max(s.max_force_n for s, _ in pairs),
+        "limit_margin_deg_tuned": min(t.limit_margin_deg for _, t in pairs),
+        "limit_margin_deg_shipped": min(s.limit_margin_deg for s, _ in pairs),
+        "limited_cycles_shipped": sum(s.n_limited for s, _ in pairs),
         "pairs": [{"seed": sd, "shipped": asdict(s), "tuned": asdict(t)} for sd, (s, t) in zip(ho_seeds, pairs,
                                                                                               strict=True)],
     }
@@ -497,8 +512,10 @@ def run_hyper(args: argparse.Namespace) -> int:
          _fmt_stat(v["error_ratio"], spec=".3f") + f" (max {v['error_ratio']['max']:.3f})"],
         ["median joint jerk", "", "", _fmt_stat(v["jerk_ratio"], spec=".3f") + f" (max {v['jerk_ratio']['max']:.3f})"],
         ["targets touched", "{}/{}".format(*v["touched_shipped"]), "{}/{}".format(*v["touched_tuned"]), ""],
-        ["hold / limited cycles, max cuff force", "", f"{v['hold_cycles_tuned']} / {v['limited_cycles_tuned']}, "
-         f"{v['max_force_n_tuned']:.1f} N", ""],
+        ["hold / limited cycles", "", f"{v['hold_cycles_tuned']} / {v['limited_cycles_tuned']}", ""],
+        ["max cuff force (N), closest joint limit (deg)",
+         f"{v['max_force_n_shipped']:.1f}, {v['limit_margin_deg_shipped']:.1f}",
+         f"{v['max_force_n_tuned']:.1f}, {v['limit_margin_deg_tuned']:.1f}", ""],
     ]
     print_table(head, rows, "validation on the held-out subject, paired per seed")
     console.print(f"training power ratio {res['train_power_ratio']:.3f} (best feasible of {res['n_feasible']} of "

@@ -2,12 +2,10 @@
 
     exo tune kalman REC.mcap [--arm right] [--out FILE.toml] [--json]
     exo tune hyper [--subjects S1,S2] [--holdout S3] [--out FILE.toml] [--seed N] [--state FILE]
-                   [--budget N] [--repeats K] [--targets 2,5,7] [--settle S] [--pd | --no-pd] [--json]
 
 ``kalman`` identifies scheme B's Q and R from a recording by autocovariance least squares
-(:mod:`services.tune.kalman`); ``hyper`` fits scheme A's hyper gains (and with ``--pd`` its PD
-admittance) in the in-process closed loop on the simulated subjects by Nelder-Mead, validated on a
-held-out subject over several seeds (:mod:`services.tune.hyper`). See docs/tuning.md.
+(:mod:`services.tune.kalman`); ``hyper`` fits scheme A's hyper gains in the in-process closed loop on
+the simulated subjects (:mod:`services.tune.hyper`). See docs/tuning.md.
 """
 
 from __future__ import annotations
@@ -33,7 +31,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
     k.add_argument("--arm", default=None, help="arm to tune (default: the first arm with sensor samples)")
     k.add_argument("--out", default=None, help="write the [estimator.kalman] TOML snippet here")
     k.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
-    h = sub.add_parser("hyper", help="fit scheme A's hyper gains (and PD) in the simulated closed loop")
+    h = sub.add_parser("hyper", help="fit scheme A's hyper gains in the simulated closed loop")
     from services.tune.hyper import add_hyper_args
 
     add_hyper_args(h)

@@ -15,6 +15,7 @@ def _check(out: dict, cfg) -> None:
     assert (out["final_error_m"] < 0.02).all(), out["final_error_m"]
     assert np.isfinite(out["touch_time_s"]).all()
     assert out["n_hold"] == 0
+    assert isinstance(out["n_limited"], int) and out["n_limited"] == 0  # no reference limiter clipping
     assert (np.abs(out["dq"]) <= cfg["limits.dq_max"] + 1e-9).all()
     # the person does (net positive) work on the exoskeleton through the cuffs
     assert sum(np.sum(out["power"][s]) for s in SENSORS) > 0
@@ -46,3 +47,11 @@ def test_full_protocol_every_subject(subject, scheme):
     out = run_offline(cfg, "right", subject, targets=None, scheme=scheme)
     assert len(out["final_error_m"]) == 16
     _check(out, cfg)
+
+
+def test_limited_cycles_are_counted_when_the_velocity_limit_clips():
+    """A very high admittance (kp x 40) drives the reference into its velocity limit: counted."""
+    cfg = load_config().arm("right")
+    cfg = cfg.with_changes({"reference.pd.kp": (np.asarray(cfg["reference.pd.kp"]) * 40).tolist()})
+    out = run_offline(cfg, "right", "S1", targets=[2], scheme="A", settle_s=0.5)
+    assert out["n_limited"] > 0
