@@ -57,6 +57,11 @@ def test_space_origin_is_the_shipped_gains_and_rows_keep_their_sum():
     assert np.allclose(g.alpha.sum(axis=1), G0.alpha.sum(axis=1))  # Γ̂ stays a torque estimate
     assert np.all(g.alpha[3:, 0] == 0) and np.all(g.alpha[5:, 1] == 0)  # a sensor cannot feel these
     assert np.allclose(_coords(g), X_STAR)
+    # the trust region: at most 2x / half the shipped admittance, kd at most 2x, filter within 1/3..3x
+    far = SPACE.gains(np.array([9.0, -9.0, 9.0, 9.0, -9.0, 9.0, 9.0, 9.0]))
+    assert np.allclose(far.kp[[0, 5]], 2 * G0.kp[[0, 5]]) and np.allclose(far.kp[3], G0.kp[3] / 2)
+    assert np.allclose(far.kd, 2 * G0.kd) and far.filter_hz == pytest.approx(3 * G0.filter_hz)
+    assert np.all(far.alpha > 0) == np.all(G0.alpha > 0)
     # without --pd only alpha moves; the admittance factors then scale alpha's rows
     nopd = H.Space(G0, pd=False)
     assert nopd.dim == 6
