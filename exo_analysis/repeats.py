@@ -181,6 +181,17 @@ def summarize(blocks: Sequence[Any]) -> RepeatSummary:
 COMPARABLE = 1.25
 
 
+#: "used more": the joint angle's SD at least this factor larger
+MORE_USE = 1.05
+
+
+def _verdict(per_subject: list[bool]) -> bool | str | None:
+    """True if every subject shows it, False if none, "partly" otherwise (None: nothing to judge)."""
+    if not per_subject:
+        return None
+    return True if all(per_subject) else (False if not any(per_subject) else "partly")
+
+
 def _abs_log_ratio(x: float, y: float) -> float:
     return abs(math.log(x / y)) if x > 0 and y > 0 and math.isfinite(x) and math.isfinite(y) else math.nan
 
@@ -195,9 +206,11 @@ def paper_comparison(summary: RepeatSummary) -> dict[str, Any]:
 
     Findings (paper section V): (1) task-space error comparable between the schemes (Table II); (2) joint
     jerk comparable (Fig. 7b); (3) scheme B evens out the forearm ("lower") and handle power exchange
-    (Table III): |log(handle / forearm)| smaller under B than under A; (4) joints 3 and 5 are used less
-    under A than under B (Fig. 6, 7a): their angle's SD during the movements larger under B. "Comparable"
-    is a B / A ratio within 1 / :data:`COMPARABLE` .. :data:`COMPARABLE` for every subject."""
+    (Table III): abs(ln(handle / forearm)) smaller under B than under A; (4) joints 3 and 5 are used less
+    under A than under B (Fig. 6, 7a): the SD of both angles during the movements at least
+    :data:`MORE_USE` times larger under B. "Comparable" is a B / A ratio within 1 / :data:`COMPARABLE` ..
+    :data:`COMPARABLE` for every subject; (3) and (4) are True for every subject, "partly" for some,
+    False for none."""
     cells: dict[str, list[bool]] = {"table2_sum_of_segment_ms": [], "table2_rms": [],
                                     **{f"table3_{s}": [] for s in SENSORS}}
     ratios: dict[str, list[float]] = {"error": [], "jerk": []}
@@ -232,20 +245,20 @@ def paper_comparison(summary: RepeatSummary) -> dict[str, Any]:
     p_even = [(_abs_log_ratio(p["A"][2], p["A"][1]), _abs_log_ratio(p["B"][2], p["B"][1]))
               for p in PAPER_TABLE_III_MW.values()]
     even = [(a, b) for a, b in even if math.isfinite(a) and math.isfinite(b)]
-    even_ok = None if not even else sum(b < a for a, b in even) > len(even) / 2
+    even_ok = _verdict([b < a for a, b in even])
     use_ok = None
     if usage and all(math.isfinite(x) for u in usage for x in u[1:]):
-        use_ok = sum(b3 > a3 and b5 > a5 for _s, a3, b3, a5, b5 in usage) > len(usage) / 2
+        use_ok = _verdict([b3 > MORE_USE * a3 and b5 > MORE_USE * a5 for _s, a3, b3, a5, b5 in usage])
     findings = [
         {"finding": "task-space error comparable between schemes (Table II)",
          "paper": "B / A 0.90-1.04", "simulation": rng(ratios["error"]), "reproduced": comparable(ratios["error"])},
         {"finding": "joint jerk comparable between schemes (Fig. 7b)", "paper": "comparable distributions",
-         "simulation": rng(ratios["jerk"]) + " (median |jerk|, mean over joints)",
+         "simulation": rng(ratios["jerk"]) + " (median abs jerk, mean over joints)",
          "reproduced": comparable(ratios["jerk"])},
         {"finding": "scheme B evens out forearm and handle power exchange (Table III)",
-         "paper": "|ln(handle / forearm)| A " + ", ".join(f"{a:.2f}" for a, _ in p_even) + "; B "
+         "paper": "abs(ln(handle / forearm)) A " + ", ".join(f"{a:.2f}" for a, _ in p_even) + "; B "
          + ", ".join(f"{b:.2f}" for _, b in p_even),
-         "simulation": ("|ln(handle / forearm)| A " + ", ".join(f"{a:.2f}" for a, _ in even) + "; B "
+         "simulation": ("abs(ln(handle / forearm)) A " + ", ".join(f"{a:.2f}" for a, _ in even) + "; B "
                         + ", ".join(f"{b:.2f}" for _, b in even)) if even else "-",
          "reproduced": even_ok},
         {"finding": "joints 3 and 5 used less under A than under B (Fig. 6, 7a)", "paper": "yes (subject 1 shown)",
@@ -300,7 +313,7 @@ def render_markdown(summary: RepeatSummary) -> list[str]:
               "### The paper's qualitative findings", "",
               "| finding | paper | simulation | reproduced |", "|---|---|---|---|"]
     for f in cmp["findings"]:
-        verdict = {True: "yes", False: "**no**", None: "n/a"}[f["reproduced"]]
+        verdict = {True: "yes", False: "**no**", None: "n/a", "partly": "partly"}[f["reproduced"]]
         lines.append(f"| {f['finding']} | {f['paper']} | {f['simulation']} | {verdict} |")
     lines.append("")
     return lines

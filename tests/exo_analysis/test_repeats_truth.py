@@ -123,3 +123,15 @@ def test_paper_comparison_states_each_finding_and_the_factor_two_cells():
     assert c["within_factor_two"]["table3_upper"] == [0, 6]
     md = "\n".join(render_markdown(summarize(blocks)))
     assert "qualitative findings" in md and "**no**" in md and "Table III upper 0/6" in md
+
+
+def test_paper_comparison_says_partly_when_only_some_subjects_show_it():
+    from exo_analysis.repeats import paper_comparison
+
+    blocks = [_paper_block("S1", "A", 0.070, (80.0, 150.0, 300.0), 10.0, 5.0),
+              _paper_block("S1", "B", 0.072, (80.0, 220.0, 230.0), 10.5, 8.0),
+              _paper_block("S2", "A", 0.070, (80.0, 200.0, 210.0), 10.0, 8.0),
+              _paper_block("S2", "B", 0.072, (80.0, 150.0, 300.0), 10.5, 8.1)]
+    c = paper_comparison(summarize(blocks))
+    assert [f["reproduced"] for f in c["findings"]] == [True, True, "partly", "partly"]
+    assert "| partly |" in "\n".join(render_markdown(summarize(blocks)))
