@@ -102,6 +102,9 @@ class BlockResult:
     #: RMS (7,) N·m of the published Γ̂ against the simulation's ground truth over the movement samples
     #: (exo_analysis.truth); None without ground truth in the recording
     torque_rms_error_nm: np.ndarray | None = None
+    #: scheme B's measurement model (``estimator.kalman.model`` of the config recorded at the start:
+    #: "paper" or "per_cuff"); None for scheme A or a recording without its config
+    kalman_model: str | None = None
 
     @property
     def key(self) -> tuple[str, str, str]:
@@ -131,6 +134,9 @@ class BlockResult:
                          "time_to_reach_s": t.time_to_reach_s, "phase_duration_s": t.phase_duration_s,
                          "hold_fraction": _num(t.hold_fraction)}
                         for t in self.targets],
+            "torque_rms_error_vs_truth_nm": (None if self.torque_rms_error_nm is None
+                                             else [_num(x) for x in self.torque_rms_error_nm]),
+            "kalman_model": self.kalman_model,
         }
 
 
@@ -360,7 +366,15 @@ def _block_result(blk: Block, arm: str, S: SensorSeries, trial: Trial, kin: Kine
         q_movement_rad=sub.q[mask], comfort=metrics.distribution_summary(comfort_rows),
         n_torque=int(comfort_rows.shape[0]), torque_scheme_mismatch=mismatch, targets=targets,
         t_s=(sub.t_ns - t0) / 1e9, q_rad=sub.q, tip_m=tip, movement_mask=mask, target_positions_m=positions,
-        plane=plane, torque_rms_error_nm=_truth_error(trial, arm, sub.t_ns[mask]))
+        plane=plane, torque_rms_error_nm=_truth_error(trial, arm, sub.t_ns[mask]),
+        kalman_model=_kalman_model(trial, arm) if blk.scheme == "B" else None)
+
+
+def _kalman_model(trial: Trial, arm: str) -> str | None:
+    """Scheme B's measurement model in the config recorded at the start (a live change is not seen)."""
+    cfg = trial.config(arm) or {}
+    model = cfg.get("estimator", {}).get("kalman", {}).get("model")
+    return str(model) if model is not None else None
 
 
 def _truth_error(trial: Trial, arm: str, at_t_ns: np.ndarray) -> np.ndarray | None:
@@ -460,11 +474,12 @@ def table_segment_error(report: Report) -> tuple[list[str], list[list[str]]]:
 
 def table_truth(report: Report) -> tuple[list[str], list[list[str]]]:
     """RMS error of the published torque estimate against the simulation's ground truth, per joint."""
-    head = ["subject", "arm", "scheme", *[f"j{j + 1} (N·m)" for j in range(N_JOINTS)]]
+    head = ["subject", "arm", "scheme", "B model", *[f"j{j + 1} (N·m)" for j in range(N_JOINTS)]]
     rows = []
     for b in report.blocks:
         e = b.torque_rms_error_nm
-        rows.append([b.subject, b.arm, b.scheme, *(["n/a"] * N_JOINTS if e is None else [_f(x, ".3f") for x in e])])
+        rows.append([b.subject, b.arm, b.scheme, b.kalman_model or "-",
+                     *(["n/a"] * N_JOINTS if e is None else [_f(x, ".3f") for x in e])])
     return head, rows
 
 
@@ -556,8 +571,11 @@ def render_markdown(rep: Report) -> str:
         "jerk": "Median and 95th percentile of |jerk| per joint, the numbers behind Fig. 7(b).",
         "truth": "RMS over the reach/return samples of the published Γ̂ minus the true joint torque the simulated "
         "person applied (Σ_s J_s^T F_s of the noise-free cuff wrenches, exo/{arm}/truth); n/a for a recording "
-        "without ground truth (hardware). Both schemes weigh the sensors' contributions (eq. 4, eq. 10), so part "
-        "of the error is the scale of those weights, not noise.",
+        "without ground truth (hardware). Scheme A weighs the sensors' contributions (eq. 4) and scheme B's paper "
+        "model (eq. 10) takes each cuff's contribution as a measurement of the whole torque, so there part of the "
+        "error is the model, not noise: the human's torque is shared between the cuffs. Scheme B's per_cuff model "
+        "(estimator.kalman.model, docs/tuning.md) filters each cuff's contribution and sums them. \"B model\" is "
+        "the model in the config recorded at the start.",
     }
     for key, (title, fn) in TABLES.items():
         head, rows = fn(rep)

@@ -75,8 +75,9 @@ COMPONENTS: dict[str, str] = {
     "reference": "services.reference.component:ReferenceComponent",
     "recorder": "services.recorder.component:RecorderComponent",
 }
-#: the order components of one process are built and served in (data flow order), whatever the
-#: order on the command line: a key read by several of them reaches the producer of the next stage first
+#: the order components of one process are built in (data flow order), whatever the order on the
+#: command line; a Zenoh input read by several of them reaches them in the reverse order (consumers
+#: first, see Host._add_input)
 ORDER: tuple[str, ...] = tuple(COMPONENTS)
 
 _REJECT_LOG_PERIOD_S = 1.0
@@ -501,7 +502,13 @@ class Host:
             sub = self._subs.get(inp.key)
             if sub is None:
                 sub = self._subs[inp.key] = _Subscription(inp.key)
-            sub.readers = tuple(r for ch in self._ordered() for r in ch.inputs if r.key == inp.key)
+            # a Zenoh input read by several components goes to the consumer of the next stage first: the
+            # producer (the estimator) hands its output on in the same call, and its consumer (the
+            # reference) must already have seen the input that output answers (its newest seq, a new
+            # sensor_io run): otherwise a torque looks like it answers no sample seen, or, after a
+            # sensor_io restart, like a torque seq going back ("torque_sequence" instead of
+            # "sensor_io_restart"). Outputs are the same either way (the join is by seq).
+            sub.readers = tuple(r for ch in reversed(self._ordered()) for r in ch.inputs if r.key == inp.key)
             if self._ready:
                 self._refresh_subscription(sub)
 

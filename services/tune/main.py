@@ -2,6 +2,7 @@
 
     exo tune kalman REC.mcap [--model paper|per_cuff] [--arm right] [--out FILE.toml] [--json]
     exo tune hyper [--subjects S1,S2] [--holdout S3] [--out FILE.toml] [--seed N] [--state FILE]
+                   [--budget N] [--targets 2,5,7] [--settle S] [--repeats K] [--pd | --no-pd] [--json]
 
 ``kalman`` identifies scheme B's Q and R from a recording by autocovariance least squares
 (:mod:`services.tune.kalman`); ``hyper`` fits scheme A's hyper gains in the in-process closed loop on

@@ -36,13 +36,15 @@ class PointKinematics:
         return {s: J.copy() for s in SENSORS}
 
 
-def _known_trial(path, offset_m=0.01, schemes=("A", "B"), hold_in=None):
+def _known_trial(path, offset_m=0.01, schemes=("A", "B"), hold_in=None, config_right=None):
     """Reach/return along the reference segments with a constant perpendicular offset; known wrench and
     velocity during the movements, very different numbers during rest (which must not count)."""
     t = 0
     seq = 0
     with TrialWriter(path, transforms=False) as w:
         w.add_metadata("trial", {"trial": "known", "timing": json.dumps({"touch_radius_m": 0.015})})
+        if config_right is not None:
+            w.add_metadata("config/right", {"json": json.dumps(config_right)})
 
         def cue(phase, target, frm, scheme):
             pos = P0 if target == 0 else TARGETS[target]
@@ -105,6 +107,18 @@ def test_known_answers_through_the_whole_pipeline(tmp_path):
             ("reach", 1, True), ("return", 0, True), ("reach", 2, True), ("return", 0, True)]
         assert all(x.min_distance_m == pytest.approx(0.01, rel=1e-6) for x in b.targets)
     assert rep.reach_tolerance_m == 0.015
+
+
+def test_scheme_b_blocks_name_the_kalman_model_of_the_recorded_config(tmp_path):
+    path = tmp_path / "model.mcap"
+    _known_trial(path, config_right={"estimator": {"kalman": {"model": "per_cuff"}}})
+    rep = compute_report(load_trial(path), kinematics={"right": PointKinematics()})
+    assert [(b.scheme, b.kalman_model) for b in rep.blocks] == [("A", None), ("B", "per_cuff")]
+    assert [b.to_dict()["kalman_model"] for b in rep.blocks] == [None, "per_cuff"]
+    path2 = tmp_path / "noconfig.mcap"
+    _known_trial(path2)  # no config recorded: the model is not guessed
+    assert [b.kalman_model for b in compute_report(load_trial(path2), kinematics={"right": PointKinematics()}
+                                                   ).blocks] == [None, None]
 
 
 def test_holds_during_a_move_are_reported(tmp_path):

@@ -6,13 +6,17 @@ torques and references (payload bytes, seq by seq)."""
 from __future__ import annotations
 
 import argparse
+import threading
 
 import pytest
 import zenoh
 
 from exo_runtime.host import Host
+from exo_sim import SimArm
 from exo_ul8 import keys
 from exo_ul8.config import load_config
+from exo_ul8.messages import JointReference
+from exo_ul8.protocol import start_posture
 from services.estimator.component import EstimatorComponent
 from services.reference.component import ReferenceComponent
 from tests.exo_runtime.layout_driver import SimDriver, assert_bit_identical
@@ -84,4 +88,54 @@ def test_composed_process_subscribes_on_zenoh_only_what_it_does_not_write(sessio
         assert {keys.sensors("right"), keys.mirror("right"), keys.ESTOP} <= on_zenoh
         assert isinstance(h.session, zenoh.Session)
     finally:
+        h.close()
+
+
+def test_composed_reference_sees_a_sample_before_the_torque_that_answers_it(session_factory, dep):
+    # In one process the estimator hands its torque to the reference in the same call; the sample must
+    # reach the reference first. Otherwise a torque answering the first sample (seq 500) looks like it
+    # answers no sample seen, and after a sensor_io restart (new run, seq from 0) the torque's seq going
+    # back is blamed on the estimator ("torque_sequence") instead of "sensor_io_restart".
+    h = Host(session_factory())
+    s = session_factory("client")
+    got: dict[tuple[int, int], JointReference] = {}
+    cond = threading.Condition()
+
+    def on_ref(sample):
+        r = JointReference.decode(sample.payload.to_bytes())
+        with cond:
+            got[(r.run, r.seq)] = r
+            cond.notify_all()
+
+    sub = s.declare_subscriber(keys.reference("right"), on_ref)
+    pub = s.declare_publisher(keys.sensors("right"), priority=zenoh.Priority.REAL_TIME,
+                              congestion_control=zenoh.CongestionControl.BLOCK)
+    try:
+        h.add(EstimatorComponent, dep, ARMS, argparse.Namespace())
+        h.add(ReferenceComponent, dep, ARMS, argparse.Namespace())
+        h.ready()
+        h.start()
+        SimDriver(s, ARMS, dep).wait_alive()
+        sim = SimArm("right", dep.arm("right"), subject="S1", seed=3)
+        sim.reset(start_posture("right"))
+        ref = h.components["reference"].component.arms["right"]
+        before = None
+        for run, seqs in ((11, range(500, 520)), (22, range(0, 20))):
+            for k in seqs:
+                m = sim.sample(k)
+                m.run = run
+                pub.put(m.encode())
+                with cond:  # every sample is answered (bounded wait), in hold: not armed
+                    assert cond.wait_for(lambda k=k, run=run: any(key[1] == k for key in got), timeout=20.0)
+                sim.step(sim.q.copy(), sim.dq * 0.0, True)
+            if before is None:
+                before = dict(ref.counters)
+        assert before.get("refused_torque", 0) == 0, before
+        assert ref.counters.get("refused_torque", 0) == 0, dict(ref.counters)
+        assert ref.counters["stream:new_run"] == 1  # the restart is seen as sensor_io's (sensor_io_restart)
+        assert ref.counters.get("stream:seq_jump", 0) == 0, dict(ref.counters)
+    finally:
+        sub.undeclare()
+        pub.undeclare()
+        s.close()
         h.close()
