@@ -81,14 +81,14 @@ x-exo-service: &exo-service
     EXO_WATCHDOG: "${EXO_WATCHDOG-stall_s=10,fault_s=5,router_s=60,heartbeat_file=/tmp/exo-heartbeat}"
 
 # The control path (sensor_io, control): may use SCHED_FIFO and lock its memory (docs/realtime.md).
-# The rtprio and memlock limits are what let the unprivileged user (uid 10001) do it; SYS_NICE also
-# covers a root process and nice < 0. Where a kernel or engine refuses them, the option is skipped
-# with one log line and the service runs on.
+# SYS_NICE covers a root process and nice < 0; the rtprio and memlock limits that let the
+# unprivileged user (uid 10001) use SCHED_FIFO and mlockall are in compose.realtime.yaml, which the
+# lab's hardware.env adds (COMPOSE_FILE): an engine that may not raise hard limits (rootless podman,
+# a container in a container) refuses to start a container that asks for them, so the default stack
+# does not. Where a kernel or engine refuses an option, it is skipped with one log line and the
+# service runs on.
 x-realtime: &realtime
   cap_add: [SYS_NICE]
-  ulimits:
-    rtprio: {soft: 98, hard: 98}
-    memlock: {soft: -1, hard: -1}
 
 x-healthcheck: &healthcheck
   interval: 10s

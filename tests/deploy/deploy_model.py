@@ -127,9 +127,25 @@ def interpolate(value: Any, env: dict[str, str]) -> Any:
     return _VAR.sub(sub, value)
 
 
+def _merged(base: Any, over: Any) -> Any:
+    """Compose's merge of an override file, for mappings (what our overrides use): keys added or
+    merged, any other value replaced."""
+    if isinstance(base, dict) and isinstance(over, dict):
+        return {**base, **{k: _merged(base[k], v) if k in base else v for k, v in over.items()}}
+    return over
+
+
 def load_compose(env: dict[str, str]) -> dict[str, Any]:
-    """compose.yaml parsed (YAML anchors and merge keys resolved) and interpolated with ``env``."""
-    data = yaml.safe_load(COMPOSE.read_text())
+    """The files of ``COMPOSE_FILE`` (default compose.yaml, ``:``-separated, relative to deploy/)
+    parsed (YAML anchors and merge keys resolved), merged in order and interpolated with ``env``."""
+    files = [f for f in env.get("COMPOSE_FILE", COMPOSE.name).split(":") if f]
+    assert files[0] == COMPOSE.name, f"COMPOSE_FILE must start with {COMPOSE.name}: {files}"
+    data: dict[str, Any] = {}
+    for f in files:
+        part = yaml.safe_load((DEPLOY / f).read_text())
+        unknown = set(part.get("services", {})) - set(data.get("services", part["services"]))
+        assert not unknown, f"{f} adds services compose.yaml does not have: {sorted(unknown)}"
+        data = _merged(data, part)
     return interpolate(data, env)
 
 

@@ -107,15 +107,19 @@ def test_every_healthcheck_first_checks_the_watchdogs_heartbeat(sim):
 def test_the_control_path_may_use_the_real_time_options(sim, hw):
     """sensor_io and the control containers (docs/realtime.md): SCHED_FIFO and locked memory permitted
     to the unprivileged user (rtprio, memlock limits; SYS_NICE), their options valid; nothing else."""
-    for compose in (sim, hw):
+    assert hardware_env()["COMPOSE_FILE"] == "compose.yaml:compose.realtime.yaml"
+    assert "COMPOSE_FILE" not in sim_env()  # the default stack asks for no limit an engine may refuse
+    for compose, limits in ((sim, False), (hw, True)):
         for name, svc in exo_services(compose).items():
             control_path = name.startswith(("sensor-io-", "control-"))
             assert ("SYS_NICE" in svc.get("cap_add", [])) == control_path, name
-            if not control_path:
+            if not control_path or not limits:
                 assert "ulimits" not in svc, name
+            if not control_path:
                 continue
             assert svc["cap_add"] == ["SYS_NICE"] and svc["cap_drop"] == ["ALL"], name
-            assert svc["ulimits"] == {"rtprio": {"soft": 98, "hard": 98}, "memlock": {"soft": -1, "hard": -1}}
+            if limits:
+                assert svc["ulimits"] == {"rtprio": {"soft": 98, "hard": 98}, "memlock": {"soft": -1, "hard": -1}}
             text = svc["environment"]["EXO_REALTIME"]
             opts = realtime.effective(load_config(None).arm("right"), text)  # validated as the service does
             assert opts["realtime.policy"] == "fifo" and opts["realtime.lock_memory"] is True, name
