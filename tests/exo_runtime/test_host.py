@@ -153,14 +153,16 @@ def test_composed_components_chain_directly_and_publish_on_zenoh_without_echo(ho
     n = 50
     for k in range(n):
         pub.put(_sample(k).encode())
-    assert cons.wait(lambda: len(cons.sensors) >= n0 + n)
-    # one callback chain per sample: each torque reached the consumer inside the producer's put,
-    # on the Zenoh callback thread that delivered the sample, before the consumer got the sample itself
+    # the last sample's torque reaches the consumer just after the sample itself (same chain)
+    assert cons.wait(lambda: len(cons.sensors) >= n0 + n and len(cons.torques) >= n0 + n)
+    # one callback chain per sample: the consumer got the sample first (a Zenoh input reaches the
+    # consumer of the next stage first), then the torque answering it inside the producer's put, on the
+    # Zenoh callback thread that delivered the sample
     assert len(cons.torques) == n0 + n, "a torque was delivered twice (echo) or lost"
     assert [t.seq for t in cons.torques[n0:]] == list(range(n))
     assert 999_999 not in [t.seq for t in cons.torques]
     chain = [e for e in cons.events if e[1] < n]
-    assert [(w, q) for w, q, _ in chain] == [(w, k) for k in range(n) for w in ("torque", "sensors")]
+    assert [(w, q) for w, q, _ in chain] == [(w, k) for k in range(n) for w in ("sensors", "torque")]
     assert all(chain[2 * k][2] == chain[2 * k + 1][2] for k in range(n))
     np.testing.assert_array_equal(cons.torques[-1].gamma, _sample(n - 1).q)
     # ... and every torque also went out on Zenoh for the other processes
