@@ -200,6 +200,11 @@ def within_factor_two(sim: float, paper: float) -> bool:
     return math.isfinite(sim) and paper > 0 and 0.5 <= sim / paper <= 2.0
 
 
+def _ratio(x: float, y: float) -> float:
+    """x / y, or NaN where y is not a positive finite number (a block without movement)."""
+    return x / y if math.isfinite(x) and math.isfinite(y) and y > 0.0 else math.nan
+
+
 def paper_comparison(summary: RepeatSummary) -> dict[str, Any]:
     """How the simulated means compare with the paper: Table II / III cells within a factor of two, and
     the paper's four qualitative findings, each reproduced or not (``None``: not computable here).
@@ -228,8 +233,10 @@ def paper_comparison(summary: RepeatSummary) -> dict[str, Any]:
                     cells[f"table3_{s}"].append(within_factor_two(st[f"power_{s}"].mean, float(pv)))
         if "A" in by_scheme and "B" in by_scheme:
             a, b = by_scheme["A"], by_scheme["B"]
-            ratios["error"].append(b["task_error_rms"].mean / a["task_error_rms"].mean)
-            ratios["jerk"].append(b["jerk_median_mean_over_joints"].mean / a["jerk_median_mean_over_joints"].mean)
+            # a block held throughout has no error or jerk: its ratio is NaN and left out (not a crash)
+            ratios["error"].append(_ratio(b["task_error_rms"].mean, a["task_error_rms"].mean))
+            jerk = "jerk_median_mean_over_joints"
+            ratios["jerk"].append(_ratio(b[jerk].mean, a[jerk].mean))
             even.append((_abs_log_ratio(a["power_handle"].mean, a["power_forearm"].mean),
                          _abs_log_ratio(b["power_handle"].mean, b["power_forearm"].mean)))
             usage.append((subj, a["joint_sd_j3"].mean, b["joint_sd_j3"].mean, a["joint_sd_j5"].mean,
@@ -240,6 +247,7 @@ def paper_comparison(summary: RepeatSummary) -> dict[str, Any]:
         return None if not r else all(1.0 / COMPARABLE <= x <= COMPARABLE for x in r)
 
     def rng(r: list[float]) -> str:
+        r = [x for x in r if math.isfinite(x)]
         return f"B / A {min(r):.2f}-{max(r):.2f}" if r else "-"
 
     p_even = [(_abs_log_ratio(p["A"][2], p["A"][1]), _abs_log_ratio(p["B"][2], p["B"][1]))

@@ -79,6 +79,12 @@ BIAS_WALK = np.array([0.01, 0.01, 0.01, 0.0005, 0.0005, 0.0005])
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
 
+#: s of a continuous hold after which the simulated person gives up the current move and relaxes in
+#: the posture they are in (a person pushing on an exoskeleton that has stopped stops within seconds;
+#: longer than the 0.2-0.3 s of a voluntary reaction, so a short hold between blocks changes nothing)
+GIVE_UP_S = 2.0
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """3-vector cross product (np.cross costs ~15 us per call, this ~1 us)."""
     a0, a1, a2 = a
@@ -135,6 +141,8 @@ class SimArm:
         self.muscles = Muscles(self.subject, motor, self.variability)
         self.intent = Intent(self.person, self.subject, q0, motor, self.variability)
         self.cue_t_ns: int | None = None
+        #: how long (s) the drives have been braked without a break (see GIVE_UP_S)
+        self.held_s = 0.0
         self.muscle_torque = np.zeros(N_JOINTS)
         # strap the cuffs: rest offset of the human attachment from the exo sensor frame, in the sensor frame
         self._rest_p = [np.zeros(3)] * 3
@@ -182,6 +190,12 @@ class SimArm:
             raise SafetyError(f"SimArm.step: q_ref/dq_ref must have shape (7,), got {q_ref.shape}/{dq_ref.shape}")
         if not (np.isfinite(q_ref).all() and np.isfinite(dq_ref).all()):
             raise SafetyError("SimArm.step: non-finite q_ref/dq_ref refused by the drives")
+        # a person whose exoskeleton stays stopped gives up the move after GIVE_UP_S and relaxes where
+        # they are (without this, a held arm with a plan pushes on for ever and its cuff forces stay
+        # above the wrench limit: the arm could never be re-armed, which no person would do)
+        self.held_s = self.held_s + self.dt_s if hold else 0.0
+        if self.held_s >= GIVE_UP_S and self.intent.target_m is not None:
+            self.intent.hold(self.human_q)
         self.intent.update(self.t_s, self.dt_s, self.tip_position())
         self.muscles.advance(self.dt_s)
         t0_s = self.t_s

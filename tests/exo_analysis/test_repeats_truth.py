@@ -135,3 +135,16 @@ def test_paper_comparison_says_partly_when_only_some_subjects_show_it():
     c = paper_comparison(summarize(blocks))
     assert [f["reproduced"] for f in c["findings"]] == [True, True, "partly", "partly"]
     assert "| partly |" in "\n".join(render_markdown(summarize(blocks)))
+
+
+def test_paper_comparison_leaves_out_a_subject_held_throughout():
+    # a block held from its start has no error and no jerk: the B / A ratio is left out, not a crash
+    from exo_analysis.repeats import paper_comparison
+
+    blocks = [_paper_block("S1", "A", 0.070, (80.0, 150.0, 300.0), 10.0, 5.0),
+              _paper_block("S1", "B", 0.072, (80.0, 220.0, 230.0), 10.5, 8.0),
+              _paper_block("S3", "A", 0.0, (0.0, 0.0, 0.0), 0.0, 5.0),
+              _paper_block("S3", "B", 0.0, (0.0, 0.0, 0.0), 0.0, 5.0)]
+    c = paper_comparison(summarize(blocks))
+    assert [f["reproduced"] for f in c["findings"]][:2] == [True, True]  # from S1 alone
+    assert "qualitative findings" in "\n".join(render_markdown(summarize(blocks)))

@@ -270,3 +270,20 @@ def test_a_new_person_keeps_the_clock_in_the_very_next_sample():
     t_before = b.read().t_ns
     b.apply_config(cfg.with_changes({"sim.subject": "S3"}))
     assert b.read().t_ns >= t_before > 0
+
+
+def test_a_person_held_for_long_gives_up_and_relaxes():
+    # without it, a held arm whose person has a plan pushes on for ever: forces above the wrench limit,
+    # saturated flags, and an arm that can never be re-armed (seen in a live trial)
+    from exo_sim.arm import GIVE_UP_S
+
+    sim = SimArm("right", CFG["right"], subject="S3", seed=2)
+    sim.set_cue(target_positions("right")[2], 1.0, 0)
+    rate = round(1.0 / CFG["right"].dt)
+    pushing = [np.linalg.norm(s.wrench["handle"][:3]) for s in _run_hold(sim, int(0.9 * GIVE_UP_S * rate))]
+    assert sim.intent.target_m is not None and max(pushing[-20:]) > 2.0  # still pushing before GIVE_UP_S
+    later = [np.linalg.norm(s.wrench["handle"][:3]) for s in _run_hold(sim, int(2.0 * rate))]
+    assert sim.intent.target_m is None  # gave the move up
+    assert max(later[-20:]) < 0.25 * max(pushing[-20:])  # and relaxed
+    sim.step(sim.q, Z7, False)  # a cycle out of hold starts the count again
+    assert sim.held_s == 0.0
