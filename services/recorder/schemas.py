@@ -6,8 +6,9 @@ is self-describing, so a schema is not required by MCAP; we still attach a JSON 
 the fields before decoding, and a reader knows what each field means. The schema is generated from the
 message's field declarations in the contract, never written here.
 
-The derived ``foxglove.FrameTransforms`` channel is JSON with Foxglove's published JSON schema
-(github.com/foxglove/foxglove-sdk, schemas/jsonschema/FrameTransforms.json), restated here as data.
+The Foxglove view channels (``foxglove.FrameTransforms``, scene, joint states) are not made here:
+``services/viewer/export.py`` adds them to a finished recording with Foxglove's own JSON schemas
+(vendored in ``services/viewer``).
 """
 
 from __future__ import annotations
