@@ -160,8 +160,12 @@ class TwoArms(ReferenceWatch):
         return r
 
     def engage(self, max_cycles: int = 300) -> JointReference:
-        self.estop_pub.put(EStop(arm=FOLLOWER, seq=1, t_ns=0, engaged=False, source="test").encode())
-        for _ in range(max_cycles):
+        # the re-arm is refused while the follower's reference has no fresh mirror target yet (it comes
+        # from the mirror process by another route than the one this session saw it on): re-send it
+        # every 20 cycles until engaged (bounded), as an operator would
+        for k in range(max_cycles):
+            if k % 20 == 0:
+                self.estop_pub.put(EStop(arm=FOLLOWER, seq=1 + k, t_ns=0, engaged=False, source="test").encode())
             r = self.cycle()
             st = self.status.get("reference")
             if r.mode == "mirror" and st is not None and st.code == "mirror_engaged":

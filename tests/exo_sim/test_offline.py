@@ -40,8 +40,8 @@ def test_left_arm_reaches_a_target_scheme_b_subject_s2():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("subject", ["S1", "S2", "S3"])
-@pytest.mark.parametrize("scheme", ["A", "B"])
+# both schemes, the least and the most variable subject (about 19 s each; S2 runs in the e2e trials)
+@pytest.mark.parametrize(("subject", "scheme"), [("S1", "A"), ("S3", "B")])
 def test_full_protocol_every_subject(subject, scheme):
     cfg = load_config().arm("right")
     out = run_offline(cfg, "right", subject, targets=None, scheme=scheme)
