@@ -13,9 +13,10 @@ Definitions (docs/report.md has the long form):
 * Tip positions: forward kinematics of the *measured* q with the URDF recorded in the trial (falls
   back to the built-in model).
 * Task-space error (Table II): d = minimum distance of each movement sample to its cued straight
-  segment (#0 -> #i while reaching, #i -> #0 while returning); the table shows the RMS over all
-  movement samples, sqrt(Σ_γ Σ_i d²_γ,i / N); the other reading of the paper's formula,
-  sqrt(Σ_γ mean_i d²_γ,i), is reported beside it in report.json / report.md.
+  segment (#0 -> #i while reaching, #i -> #0 while returning); the table shows the paper's metric,
+  sqrt(Σ_γ mean_i d²_γ,i) (its formula "summed over all segments"; what the paper's Table II is and
+  what it is compared with), and beside it the RMS over all movement samples, sqrt(Σ_γ Σ_i d²_γ,i / N)
+  (about a quarter of it with 16 segments).
 * Power exchange (Table III): P_s = F_s · (J_s(q) dq), F_s the measured wrench [f; τ] and J_s the
   LOCAL Jacobian of sensor s; the table shows mean |P_s| over the movement samples in mW (the paper's
   values are all positive; a signed mean would let pushing and braking cancel). The signed mean is
@@ -393,15 +394,16 @@ def _f(x: float | None, fmt: str) -> str:
 
 
 def table_ii(report: Report) -> tuple[list[str], list[list[str]]]:
-    """Table II: task-space error (m) per subject (and arm) and scheme."""
+    """Table II: task-space error (m) per subject (and arm) and scheme, in the paper's metric
+    (sqrt of the sum over segments of each segment's mean squared distance) and as a true RMS."""
     schemes = report.schemes()
-    head = ["subject", "arm", *[f"scheme {s} (m)" for s in schemes]]
+    head = ["subject", "arm", *[f"scheme {s} {k} (m)" for s in schemes for k in ("paper's metric", "RMS")]]
     rows = []
     for subj, arm in report.groups():
         row = [subj, arm]
         for sc in schemes:
             b = report.block(subj, sc, arm)
-            row.append(_f(b.task_error.rms_m, ".4f") if b else "")
+            row += [_f(b.task_error.sum_of_segment_ms_m, ".4f"), _f(b.task_error.rms_m, ".4f")] if b else ["", ""]
         rows.append(row)
     return head, rows
 
@@ -484,7 +486,7 @@ def table_truth(report: Report) -> tuple[list[str], list[list[str]]]:
 
 
 TABLES = {
-    "table2": ("Table II - task-space error (RMS of the distance to the reference segments)", table_ii),
+    "table2": ("Table II - task-space error (distance to the reference segments)", table_ii),
     "table3": ("Table III - mean power exchange |F·v| per sensor", table_iii),
     "targets": ("Targets reached", table_targets),
     "segments": ("Task-space error, both readings of the formula", table_segment_error),
@@ -554,18 +556,20 @@ def render_markdown(rep: Report) -> str:
                                                     if k != "timing")]
     lines += ["", "Definitions and their relation to the paper are in `docs/report.md`.", ""]
     explain = {
-        "table2": "RMS over every reach/return sample of its minimum distance to the cued straight segment "
-        "(#0 -> #i, then #i -> #0), from forward kinematics of the measured joint angles: the paper's Table II "
-        "(0.06-0.12 m for three subjects) with its formula read as a true RMS (the other reading is in the "
-        "both-readings table below).",
+        "table2": "Minimum distance of every reach/return sample to the cued straight segment (#0 -> #i, then "
+        "#i -> #0), from forward kinematics of the measured joint angles. \"paper's metric\": the paper's formula "
+        "sqrt(Σ_γ (d²_γ,1 + ... + d²_γ,n) / n), the square root of the sum over the 16 segments of each segment's "
+        "mean squared distance, which is what the paper's Table II (0.06-0.12 m) reports and what it is compared "
+        "with; \"RMS\": the RMS over all samples, about a quarter of it with 16 segments.",
         "table3": "Mean over the reach/return samples of |P_s|, P_s = F_s · v_s, the measured cuff wrench "
         "[f; τ] dotted with the sensor frame's twist J_s(q) dq (both in the sensor frame); paper Table III "
         "(\"Lower\" is the forearm sensor). Lower is more transparent.",
         "targets": f"A target counts as reached when the tip came within {rep.reach_tolerance_m * 100:.1f} cm of it "
         "during its reach phase (Algorithm 1's \"touched\"), and the return as done when the tip came back within "
         "that distance of #0; distances and times to reach (from the cue's beat) are of the reach phases.",
-        "segments": "The paper's formula read two ways: the RMS over all samples (Table II above) and "
-        "sqrt(Σ over segments of each segment's mean squared distance); the worst segment helps to spot a miss.",
+        "segments": "Per block, the two quantities of Table II (the paper's metric sqrt(Σ over segments of each "
+        "segment's mean squared distance), and the RMS over all samples) with the sample count; the worst segment "
+        "helps to spot a miss.",
         "comfort": "Comfort level of eq. 6 from the estimator's TorqueEstimate.comfort during reach/return: 1 is no "
         "effort, 0 is the joint's Table I strength; p5 is the 5th percentile.",
         "jerk": "Median and 95th percentile of |jerk| per joint, the numbers behind Fig. 7(b).",

@@ -54,7 +54,7 @@ import math
 import numpy as np
 import pinocchio as pin
 
-from exo_sim.person import CUFFS, Intent, Muscles, get_subject, human_model
+from exo_sim.person import Intent, Muscles, cuff_parameters, get_subject, human_model
 from exo_ul8 import N_JOINTS, SENSORS
 from exo_ul8.config import ArmConfig
 from exo_ul8.errors import ExoError, SafetyError
@@ -119,7 +119,8 @@ class SimArm:
         self.noise_std = noise * np.array([1.0, 1.0, 1.0, TORQUE_NOISE_ARM_M, TORQUE_NOISE_ARM_M, TORQUE_NOISE_ARM_M])
         self._e_ids = [self.exo.frame_ids[SENSOR_FRAMES[s]] for s in SENSORS]
         self._h_ids = [self.person.frame_ids[SENSOR_FRAMES[s]] for s in SENSORS]
-        self._cuff = [(c["k0"], 1.0 / c["d0"] ** 2, c["c"], c["kr"], c["cr"]) for c in (CUFFS[s] for s in SENSORS)]
+        cuffs = cuff_parameters(self.subject)  # exo_sim.person.CUFFS fitted to the subject
+        self._cuff = [(c["k0"], 1.0 / c["d0"] ** 2, c["c"], c["kr"], c["cr"]) for c in (cuffs[s] for s in SENSORS)]
         self.reset()
 
     # ------------------------------------------------------------------ state

@@ -27,6 +27,22 @@ The three presets differ as the paper's three subjects differ (Table II: S1 most
 body size, strength, muscle stiffness/damping, the precision with which they aim (deadband of
 the visual correction, see :class:`Intent`) and their motor variability (:class:`Variability`).
 
+How they lead the exoskeleton (what sets the power exchange of Table III; docs/tuning.md has the
+figures and the reasoning):
+
+* **Own pace** (``movement_time_s``): a reach lasts the person's own movement time when the cue
+  allows longer (the paper's metronome beat, 3 s, is the start and the deadline); healthy self-paced
+  reaches of 10-30 cm last about 0.5-1 s (Morasso P., Exp. Brain Res. 42:223, 1981; Flash & Hogan
+  1985; Fitts P. M., J. Exp. Psychol. 47:381, 1954).
+* **Co-contraction while leading** (``co_contraction``): a factor on the relaxed impedance K, D;
+  people interacting with a device raise their arm impedance by co-contraction, of the order of 2-3x
+  (Gomi H., Osu R., J. Neurosci. 18(21):8965-8978, 1998; Burdet E. et al., Nature 414:446-449, 2001).
+* **Cuff fit** (``cuff_scale``): factors on :data:`CUFFS` for the upper-arm strap, the forearm strap
+  and the grip on the handle (strap and soft tissue ~1-10 N/mm; a grasp stiffens with grip force,
+  Hajian A. Z., Howe R. D., J. Biomech. Eng. 119:109-114, 1997). :func:`cuff_parameters`.
+
+Every preset is checked by :func:`validate_subject` against :data:`SUBJECT_RANGES` at import.
+
 Motor variability (seeded; ``sim.variability`` scales all of it, 0 = the deterministic person)
 ----------------------------------------------------------------------------------------------
 * **Signal-dependent noise** (Harris C. M., Wolpert D. M., "Signal-dependent noise determines motor
@@ -122,6 +138,15 @@ class Subject:
     correction_gain_per_s: float     #: visual correction rate of the hand goal (1/s)
     misalignment_m: float            #: scale of the joint-centre / attachment misalignment (m)
     variability: Variability = Variability()  #: motor variability (sim.variability scales it)
+    #: own pace: the person's movement time (s) for a cued reach when the cue allows longer (the
+    #: metronome's beat is the start and the deadline, not the duration); 0 = spread over the cue
+    movement_time_s: float = 0.0
+    #: how hard they lead: co-contraction factor on the relaxed muscle impedance (K and D) while the
+    #: person drives the exoskeleton (1 = relaxed; 2-3x when interacting with a device, see the docstring)
+    co_contraction: float = 1.0
+    #: fit of the cuffs on this person: factors on :data:`CUFFS` (k0, c, kr, cr) for the upper-arm strap,
+    #: the forearm strap and the grip on the handle (strap tightness, tissue, grip force)
+    cuff_scale: tuple = (1.0, 1.0, 1.0)
 
 
 _K_BASE = (30.0, 30.0, 15.0, 20.0, 3.0, 4.0, 4.0)
@@ -132,17 +157,23 @@ def _scaled(v: tuple, s: float) -> tuple:
     return tuple(round(x * s, 6) for x in v)
 
 
-#: the three presets (S1 most precise / stiffest .. S3 least precise, cf. paper Table II)
+#: the three presets (S1 most precise .. S3 least precise, cf. paper Table II). Relaxed impedance, body,
+#: strength and variability from the literature (module docstring); own pace, co-contraction and cuff
+#: fit chosen in the literature's ranges so that the power exchange comes to the paper's Table III
+#: (docs/tuning.md, "How the subjects lead the exoskeleton")
 SUBJECTS: dict[str, Subject] = {
     "S1": Subject("S1", "male", 75.0, 1.78, 1.00, _K_BASE, _D_BASE, 0.004, 2.0, 0.004,
                   Variability(sdn=0.03, tremor_hz=9.0, tremor_nm=_scaled(_TREMOR_BASE, 1.0), duration_cv=0.08,
-                              endpoint_sd_m=0.006, via_sd_m=0.020)),
+                              endpoint_sd_m=0.006, via_sd_m=0.030),
+                  movement_time_s=0.7, co_contraction=3.0, cuff_scale=(2.5, 1.2, 3.0)),
     "S2": Subject("S2", "female", 60.0, 1.65, 0.75, _scaled(_K_BASE, 0.7), _scaled(_D_BASE, 0.8), 0.007, 1.5, 0.005,
                   Variability(sdn=0.03, tremor_hz=10.0, tremor_nm=_scaled(_TREMOR_BASE, 1.2), duration_cv=0.10,
-                              endpoint_sd_m=0.008, via_sd_m=0.026)),
+                              endpoint_sd_m=0.008, via_sd_m=0.034),
+                  movement_time_s=0.9, co_contraction=2.5, cuff_scale=(2.5, 1.3, 2.0)),
     "S3": Subject("S3", "male", 92.0, 1.86, 1.20, _scaled(_K_BASE, 1.4), _scaled(_D_BASE, 1.3), 0.010, 1.0, 0.006,
                   Variability(sdn=0.04, tremor_hz=11.0, tremor_nm=_scaled(_TREMOR_BASE, 1.5), duration_cv=0.14,
-                              endpoint_sd_m=0.012, via_sd_m=0.040)),
+                              endpoint_sd_m=0.012, via_sd_m=0.044),
+                  movement_time_s=1.4, co_contraction=2.0, cuff_scale=(3.0, 1.0, 0.3)),
 }
 
 #: cuff interface (per sensor): translational k0 (N/m), stiffening length d0 (m): k = k0 (1 + (d/d0)^2),
@@ -154,6 +185,62 @@ CUFFS: dict[str, dict[str, float]] = {
     "forearm": dict(k0=1500.0, d0=0.010, c=25.0, kr=1.5, cr=0.02),
     "handle": dict(k0=3000.0, d0=0.008, c=30.0, kr=3.0, cr=0.03),
 }
+
+
+#: plausible ranges of the per-subject parameters (checked by :func:`validate_subject`)
+SUBJECT_RANGES: dict[str, tuple[float, float]] = {
+    "body_mass_kg": (40.0, 150.0), "height_m": (1.40, 2.10), "strength_scale": (0.3, 2.0),
+    "stiffness_nm_per_rad": (0.5, 100.0), "damping_nms_per_rad": (0.01, 10.0), "aim_deadband_m": (0.0, 0.02),
+    "correction_gain_per_s": (0.1, 10.0), "misalignment_m": (0.0, 0.03), "movement_time_s": (0.4, 3.0),
+    "co_contraction": (1.0, 4.0), "cuff_scale": (0.2, 10.0),
+}
+
+
+def validate_subject(sub: Subject) -> Subject:
+    """``sub`` if every parameter is inside :data:`SUBJECT_RANGES` (``movement_time_s`` may also be 0:
+    follow the cue) and the vectors have 7 (impedance) or 3 (cuffs) entries; ConfigError naming the
+    subject and the field otherwise."""
+    def bad(field: str, v: object) -> ConfigError:
+        lo, hi = SUBJECT_RANGES[field]
+        return ConfigError(f"subject {sub.name!r}: {field} = {v!r} is outside the plausible range [{lo:g}, {hi:g}]")
+
+    if sub.sex not in DE_LEVA:
+        raise ConfigError(f"subject {sub.name!r}: sex = {sub.sex!r} is not one of {sorted(DE_LEVA)}")
+    for f, n in (("stiffness_nm_per_rad", N_JOINTS), ("damping_nms_per_rad", N_JOINTS), ("cuff_scale", 3)):
+        v = getattr(sub, f)
+        if len(v) != n:
+            raise ConfigError(f"subject {sub.name!r}: {f} needs {n} values, got {len(v)}")
+        lo, hi = SUBJECT_RANGES[f]
+        if not all(math.isfinite(x) and lo <= x <= hi for x in v):
+            raise bad(f, v)
+    for f in ("body_mass_kg", "height_m", "strength_scale", "aim_deadband_m", "correction_gain_per_s",
+              "misalignment_m", "co_contraction", "movement_time_s"):
+        v = float(getattr(sub, f))
+        lo, hi = SUBJECT_RANGES[f]
+        if f == "movement_time_s" and v == 0.0:
+            continue
+        if not (math.isfinite(v) and lo <= v <= hi):
+            raise bad(f, v)
+    var = sub.variability
+    for f in ("sdn", "duration_cv", "endpoint_sd_m", "via_sd_m"):
+        if not (math.isfinite(getattr(var, f)) and 0.0 <= getattr(var, f) <= 0.5):
+            raise ConfigError(f"subject {sub.name!r}: variability.{f} = {getattr(var, f)!r} outside [0, 0.5]")
+    if not 4.0 <= var.tremor_hz <= 14.0:
+        raise ConfigError(f"subject {sub.name!r}: variability.tremor_hz = {var.tremor_hz!r} outside [4, 14] Hz")
+    return sub
+
+
+for _s in SUBJECTS.values():
+    validate_subject(_s)
+
+
+def cuff_parameters(subject: Subject) -> dict[str, dict[str, float]]:
+    """:data:`CUFFS` fitted to ``subject`` (stiffnesses and dampings x ``cuff_scale``; d0 unchanged)."""
+    out = {}
+    for s, m in zip(("upper", "forearm", "handle"), subject.cuff_scale, strict=True):
+        c = CUFFS[s]
+        out[s] = {"k0": c["k0"] * m, "d0": c["d0"], "c": c["c"] * m, "kr": c["kr"] * m, "cr": c["cr"] * m}
+    return out
 
 
 def get_subject(name: str) -> Subject:
@@ -278,6 +365,8 @@ class Intent:
         self._p0 = np.array(hand_m, dtype=float)
         self._pf = self.target_m + (hand_m - exo_tip_m)
         T = max(float(duration_s), 0.0)
+        if self.subject.movement_time_s > 0.0:
+            T = min(T, self.subject.movement_time_s)
         self._bump = np.zeros(3)
         v = self.subject.variability
         if self.var_scale > 0.0 and self.rng is not None:
@@ -333,8 +422,8 @@ class Muscles:
     without an ``rng`` or with ``variability`` 0)."""
 
     def __init__(self, subject: Subject, rng: np.random.Generator | None = None, variability: float = 0.0):
-        self.K = np.array(subject.stiffness_nm_per_rad, dtype=float)
-        self.D = np.array(subject.damping_nms_per_rad, dtype=float)
+        self.K = subject.co_contraction * np.array(subject.stiffness_nm_per_rad, dtype=float)
+        self.D = subject.co_contraction * np.array(subject.damping_nms_per_rad, dtype=float)
         self.tau_pos, self.tau_neg = strength_limits(subject)
         self.v = subject.variability
         self.rng = rng

@@ -81,10 +81,22 @@ class Evaluation:
     n_limited: int = 0         #: cycles in which the reference limiter clipped a joint
     max_force_n: float = 0.0   #: largest cuff force (N), against safety.max_wrench_force
     limit_margin_deg: float = math.nan  #: closest approach of q_ref to a joint limit (deg)
+    n_wrench: int = 0          #: cycles with a sensor's wrench above safety.max_wrench_force / _torque
 
     @property
     def all_touched(self) -> bool:
         return self.touched == self.n_moves
+
+    @property
+    def limit_hits(self) -> dict[str, int]:
+        """Cycles in which a safety limit acted: ``hold`` (the reference latched hold), ``limiter`` (the
+        reference generator's position / velocity / acceleration limiter clipped a joint), ``wrench``
+        (a measured wrench above the safety limit)."""
+        return {"hold": self.n_hold, "limiter": self.n_limited, "wrench": self.n_wrench}
+
+    @property
+    def hit_any_limit(self) -> bool:
+        return any(v > 0 for v in self.limit_hits.values())
 
 
 @dataclass(frozen=True)
@@ -128,13 +140,17 @@ def evaluate(cfg: ArmConfig, gains: Gains, subject: str, targets: list[int], see
         d2.append(point_segment_distance(out["tip"][m], pos[a], pos[b]) ** 2)
     err = float(np.sqrt(np.concatenate(d2).mean()))
     jerk = np.abs(np.diff(out["q"], 3, axis=0)) / cfg.dt ** 3
+    f_max, t_max = float(cfg["safety.max_wrench_force"]), float(cfg["safety.max_wrench_torque"])
+    over = np.zeros(len(out["t_s"]), dtype=bool)
+    for w in out["wrench"].values():
+        over |= (np.linalg.norm(w[:, :3], axis=1) > f_max) | (np.linalg.norm(w[:, 3:], axis=1) > t_max)
     return Evaluation(
         power_mw=float(sum(out["mean_power_W"].values()) * 1e3),
         power_per_sensor_mw={s: float(v * 1e3) for s, v in out["mean_power_W"].items()},
         task_error_m=err, touched=int(np.isfinite(out["touch_time_s"]).sum()), n_moves=len(out["touch_time_s"]),
         jerk_median=float(np.mean(np.median(jerk, axis=0))), n_hold=int(out["n_hold"]),
         n_limited=int(out.get("n_limited", 0)), max_force_n=float(max(out["max_force_N"].values())),
-        limit_margin_deg=margin)
+        limit_margin_deg=margin, n_wrench=int(over.sum()))
 
 
 def violations(e: Evaluation, ref: Evaluation, error_margin: float = 0.10,
@@ -145,6 +161,8 @@ def violations(e: Evaluation, ref: Evaluation, error_margin: float = 0.10,
         out.append(f"{e.n_hold} cycles in hold (a safety limit was hit)")
     if e.n_limited > 0:
         out.append(f"{e.n_limited} cycles with a reference limit clipping")
+    if e.n_wrench > 0:
+        out.append(f"{e.n_wrench} cycles with a wrench above the safety limit")
     if e.touched < ref.touched:
         out.append(f"{e.n_moves - e.touched} target(s) not touched (shipped: {ref.n_moves - ref.touched})")
     if e.task_error_m > (1.0 + error_margin) * ref.task_error_m:
@@ -215,6 +233,11 @@ class Space:
     def dim(self) -> int:
         return len(self.names)
 
+    def clip(self, x: np.ndarray) -> np.ndarray:
+        """``x`` moved into the trust region :data:`BOUNDS` (the point :meth:`gains` really uses)."""
+        b = [BOUNDS["mix"]] * 3 + [BOUNDS["admittance"]] * 3 + ([BOUNDS["kd"], BOUNDS["filter_hz"]] if self.pd else [])
+        return np.array([float(np.clip(v, lo, hi)) for v, (lo, hi) in zip(np.asarray(x, dtype=float), b, strict=True)])
+
     def gains(self, x: np.ndarray) -> Gains:
         x = np.asarray(x, dtype=float)
         a0 = np.asarray(self.g0.alpha, dtype=float)
@@ -263,14 +286,29 @@ def _stat(values: list[float]) -> dict:
             "max": float(np.max(values))}
 
 
+#: back-off factors along the line from the shipped gains (0) to the best candidate (1): if the best
+#: candidate makes a safety limit act on a held-out seed, the validation tries these in turn
+BACKOFF = (1.0, 0.75, 0.5, 0.25, 0.0)
+
+
+def _hits_per_seed(seeds: list[int], evals: list[Evaluation]) -> list[dict]:
+    return [{"seed": sd, **e.limit_hits} for sd, e in zip(seeds, evals, strict=True)]
+
+
 def fit_hyper(cfg: ArmConfig, train: list[str], holdout: str, *, seed: int = 1, budget: int = 60,
               targets: list[int] | None = None, settle_s: float = 1.5,
-              holdout_targets: list[int] | None = None, repeats: int = 5,
+              holdout_targets: list[int] | None = None, repeats: int = 5, train_seeds: int = 1,
               state_path: Path | None = None, progress: Callable[[int, int], None] | None = None,
               error_margin: float = 0.10, search_margin: float = 0.05, pd: bool = True,
               step: float = 0.4) -> dict:
     """The search and the held-out validation of the module docstring; returns a dict with the best
-    gains, every candidate (``history``) and the held-out figures (``validation``)."""
+    gains, every candidate (``history``) and the held-out figures (``validation``).
+
+    Training runs every subject on ``train_seeds`` seeds (``seed``, ``seed + 1``, ...); a candidate
+    that makes any safety limit act (:attr:`Evaluation.limit_hits`: hold, limiter, wrench) on any
+    training subject and seed is infeasible. The validation reports the limit hits per held-out seed;
+    if the best candidate hits one, it backs off along the line to the shipped gains
+    (:data:`BACKOFF`) until no held-out seed hits, and says so (``validation["backoff"]``)."""
     from scipy.optimize import minimize
 
     targets = [2, 5, 7] if targets is None else list(targets)
@@ -279,6 +317,8 @@ def fit_hyper(cfg: ArmConfig, train: list[str], holdout: str, *, seed: int = 1, 
         raise ExoError(f"--budget {budget}: at least one candidate is needed")
     if repeats < 1:
         raise ExoError(f"--repeats {repeats}: at least one held-out seed is needed")
+    if train_seeds < 1:
+        raise ExoError(f"--train-seeds {train_seeds}: at least one training seed is needed")
     g0 = Gains(np.asarray(cfg["estimator.hyper_gains.alpha"], dtype=float),
                np.asarray(cfg["reference.pd.kd"], dtype=float), float(cfg["reference.pd.filter_hz"]),
                np.asarray(cfg["reference.pd.kp"], dtype=float))
@@ -286,9 +326,13 @@ def fit_hyper(cfg: ArmConfig, train: list[str], holdout: str, *, seed: int = 1, 
     meta = {"train": train, "holdout": holdout, "seed": seed, "budget": budget, "targets": targets,
             "settle_s": settle_s, "holdout_targets": holdout_targets, "repeats": repeats, "start": g0.key(),
             "pd": pd, "step": step, "error_margin": error_margin, "search_margin": search_margin}
+    if train_seeds != 1:  # (a state file of a one-seed run stays valid)
+        meta["train_seeds"] = train_seeds
     state = State(state_path, meta)
+    tr_seeds = [seed + k for k in range(train_seeds)]
     ho_seeds = [seed + HOLDOUT_SEED_OFFSET + k for k in range(repeats)]
-    n_total = [len(train) * (1 + budget) + 2 * repeats]
+    n_train = len(train) * len(tr_seeds)
+    n_total = [n_train * (1 + budget) + 2 * repeats]
     done = [0]
     t_start = time.monotonic()
 
@@ -303,7 +347,7 @@ def fit_hyper(cfg: ArmConfig, train: list[str], holdout: str, *, seed: int = 1, 
             progress(done[0], n_total[0])
         return e
 
-    refs = {s: ev(g0, s, targets, seed, settle_s) for s in train}
+    refs = {(s, sd): ev(g0, s, targets, sd, settle_s) for s in train for sd in tr_seeds}
     history: list[Candidate] = []
     cache: dict[str, Candidate] = {}
 
@@ -316,17 +360,28 @@ def fit_hyper(cfg: ArmConfig, train: list[str], holdout: str, *, seed: int = 1, 
             return REJECTED * 10
         per, ratios, pen, why, rejected = {}, [], 0.0, [], 0
         for s in train:
-            e, r = ev(g, s, targets, seed, settle_s), refs[s]
-            v = violations(e, r, error_margin - search_margin, search_margin)
-            pr, er, jr = _ratio(e.power_mw, r.power_mw), _ratio(e.task_error_m, r.task_error_m), \
-                _ratio(e.jerk_median, r.jerk_median)
-            per[s] = {"power_mw": e.power_mw, "power_ratio": pr, "error_ratio": er, "jerk_ratio": jr,
-                      "touched": f"{e.touched}/{e.n_moves}", "n_hold": e.n_hold, "n_limited": e.n_limited}
-            ratios.append(pr)
-            rejected += int(e.n_hold > 0) + int(e.n_limited > 0) + int(e.touched < r.touched)
-            pen += 20.0 * max(0.0, er - (1.0 + error_margin - search_margin))
-            pen += 5.0 * max(0.0, jr - (1.0 - search_margin))
-            why += [f"{s}: {w}" for w in v]
+            rows = []
+            for sd in tr_seeds:
+                e, r = ev(g, s, targets, sd, settle_s), refs[(s, sd)]
+                v = violations(e, r, error_margin - search_margin, search_margin)
+                pr, er, jr = _ratio(e.power_mw, r.power_mw), _ratio(e.task_error_m, r.task_error_m), \
+                    _ratio(e.jerk_median, r.jerk_median)
+                rows.append({"seed": sd, "power_mw": e.power_mw, "power_ratio": pr, "error_ratio": er,
+                             "jerk_ratio": jr, "touched": f"{e.touched}/{e.n_moves}", **e.limit_hits})
+                ratios.append(pr)
+                # any safety limit acting on any training seed, or a target missed: infeasible
+                rejected += int(e.hit_any_limit) + int(e.touched < r.touched)
+                pen += 20.0 * max(0.0, er - (1.0 + error_margin - search_margin))
+                pen += 5.0 * max(0.0, jr - (1.0 - search_margin))
+                tag = s if len(tr_seeds) == 1 else f"{s} seed {sd}"
+                why += [f"{tag}: {w}" for w in v]
+            per[s] = {"power_mw": float(np.mean([r["power_mw"] for r in rows])),
+                      "power_ratio": float(np.mean([r["power_ratio"] for r in rows])),
+                      "error_ratio": float(np.max([r["error_ratio"] for r in rows])),
+                      "jerk_ratio": float(np.max([r["jerk_ratio"] for r in rows])),
+                      "touched": ", ".join(r["touched"] for r in rows),
+                      "n_hold": sum(r["hold"] for r in rows), "n_limited": sum(r["limiter"] for r in rows),
+                      "n_wrench": sum(r["wrench"] for r in rows), "per_seed": rows}
         p = float(np.mean(ratios))
         obj = REJECTED + rejected if rejected else p + pen
         c = Candidate(len(history), [round(float(v), 6) for v in x], obj, p, not why, "; ".join(why), per)
@@ -342,14 +397,29 @@ def fit_hyper(cfg: ArmConfig, train: list[str], holdout: str, *, seed: int = 1, 
     objective(x0)  # the shipped gains are candidate 0 (outside the tightened jerk bound by construction)
     minimize(objective, x0, method="Nelder-Mead",
              options={"initial_simplex": simplex, "maxfev": budget + dim + 1, "xatol": 0.01, "fatol": 1e-3})
-    n_total[0] = len(train) * (1 + len(history)) + 2 * repeats
+    n_total[0] = n_train * (1 + len(history)) + 2 * repeats
     feas = [c for c in history if c.feasible]
     # no candidate within the tightened bounds: the shipped gains (candidate 0) are the answer
     best_c = min(feas, key=lambda c: c.power_ratio) if feas else history[0]
-    best = space.gains(np.array(best_c.x))
+    x_best = space.clip(np.array(best_c.x))  # back off from the gains really used, inside the trust region
     # validation on the held-out subject: all targets, full settle, seeds the search never saw
-    pairs = [(ev(g0, holdout, holdout_targets, sd, FULL_SETTLE_S), ev(best, holdout, holdout_targets, sd,
-                                                                      FULL_SETTLE_S)) for sd in ho_seeds]
+    shipped = [ev(g0, holdout, holdout_targets, sd, FULL_SETTLE_S) for sd in ho_seeds]
+    backoff: list[dict] = []
+    factors = BACKOFF if np.any(x_best != 0) else (0.0,)
+    for i, f in enumerate(factors):
+        best = space.gains(f * x_best)
+        tuned = shipped if f == 0.0 else [ev(best, holdout, holdout_targets, sd, FULL_SETTLE_S) for sd in ho_seeds]
+        hits = _hits_per_seed(ho_seeds, tuned)
+        n_hits = sum(h["hold"] + h["limiter"] + h["wrench"] for h in hits)
+        backoff.append({"factor": f, "limit_hits_per_seed": hits, "limit_hit_cycles": n_hits,
+                        "power_change_mean": float(np.mean([t.power_mw / s.power_mw - 1.0
+                                                            for s, t in zip(shipped, tuned, strict=True)]))})
+        if n_hits == 0:
+            break
+        if i + 1 < len(factors) and factors[i + 1] != 0.0:
+            n_total[0] += repeats
+    factor = backoff[-1]["factor"]
+    pairs = list(zip(shipped, tuned, strict=True))
     validation = {
         "seeds": ho_seeds,
         "power_change": _stat([t.power_mw / s.power_mw - 1.0 for s, t in pairs]),
@@ -367,6 +437,12 @@ def fit_hyper(cfg: ArmConfig, train: list[str], holdout: str, *, seed: int = 1, 
         "touched_tuned": [sum(t.touched for _, t in pairs), sum(t.n_moves for _, t in pairs)],
         "hold_cycles_tuned": sum(t.n_hold for _, t in pairs),
         "limited_cycles_tuned": sum(t.n_limited for _, t in pairs),
+        "wrench_cycles_tuned": sum(t.n_wrench for _, t in pairs),
+        "limit_hits_per_seed_tuned": _hits_per_seed(ho_seeds, [t for _, t in pairs]),
+        "limit_hits_per_seed_shipped": _hits_per_seed(ho_seeds, [s for s, _ in pairs]),
+        "best_hit_limits": backoff[0]["limit_hit_cycles"] > 0 and backoff[0]["factor"] == 1.0,
+        "backoff": backoff,
+        "backoff_factor": factor,
         "max_force_n_tuned": max(t.max_force_n for _, t in pairs),
         "max_force_n_shipped": max(s.max_force_n for s, _ in pairs),
         "limit_margin_deg_tuned": min(t.limit_margin_deg for _, t in pairs),
@@ -383,13 +459,15 @@ def fit_hyper(cfg: ArmConfig, train: list[str], holdout: str, *, seed: int = 1, 
         why.append(f"mean jerk ratio {jr['mean']:.3f} > 1")
     if validation["touched_tuned"][0] < validation["touched_tuned"][1]:
         why.append("not every target touched")
-    if validation["hold_cycles_tuned"] or validation["limited_cycles_tuned"]:
-        why.append("a safety or reference limit was hit")
+    if backoff[-1]["limit_hit_cycles"]:
+        why.append("a safety limit acted on a held-out seed even with the shipped gains" if factor == 0.0
+                   else "a safety limit acted on a held-out seed")
     validation["within_constraints"] = not why
     validation["why"] = "; ".join(why)
     validation["goal_met"] = bool(not why and math.isfinite(pc["hi"]) and pc["hi"] <= -0.20) or \
         bool(not why and repeats == 1 and pc["mean"] <= -0.20)
     return {"gains": best, "gains_shipped": g0, "space": space.names, "best": best_c.to_dict(),
+            "x": (factor * x_best).tolist(), "train_seeds": tr_seeds,
             "train_power_ratio": best_c.power_ratio, "holdout": holdout, "validation": validation,
             "history": [c.to_dict() for c in history], "n_candidates": len(history),
             "n_feasible": len(feas), "n_evaluations": done[0], "wall_s": time.monotonic() - t_start}
@@ -428,6 +506,8 @@ def add_hyper_args(p: argparse.ArgumentParser) -> None:
                    help="settle time after each move in training evaluations, s (default 1.5; validation 2.0)")
     p.add_argument("--holdout-targets", default="1,2,3,4,5,6,7,8")
     p.add_argument("--repeats", type=int, default=5, help="held-out seeds for the validation (default 5)")
+    p.add_argument("--train-seeds", type=int, default=1,
+                   help="seeds per training subject (default 1); a limit hit on any of them is infeasible")
     p.add_argument("--state", default=None, help="state file for resuming (default: tune_hyper_state.json)")
     p.add_argument("--pd", action=argparse.BooleanOptionalAction, default=True,
                    help="also tune scheme A's PD (kp per joint group, kd, filter_hz); --no-pd: alpha only")
@@ -473,13 +553,15 @@ def run_hyper(args: argparse.Namespace) -> int:
             res = fit_hyper(cfg, train, holdout, seed=args.seed, budget=args.budget, targets=targets,
                             settle_s=args.settle, holdout_targets=ho_targets, repeats=args.repeats,
                             state_path=state, progress=lambda k, n: prog.update(task, completed=k, total=n),
-                            pd=args.pd)
+                            pd=args.pd, train_seeds=args.train_seeds)
     except (ExoError, ValueError) as e:
         console.print(f"[red]exo tune hyper:[/] {e}", soft_wrap=True)
         return 2
     v = res["validation"]
     note = (f"exo tune hyper --subjects {','.join(train)} --holdout {holdout} --seed {args.seed}: held-out power "
-            f"change {_fmt_stat(v['power_change'], pct=True)} over {len(v['seeds'])} seeds")
+            f"change {_fmt_stat(v['power_change'], pct=True)} over {len(v['seeds'])} seeds, safety-limit cycles "
+            f"{v['hold_cycles_tuned'] + v['limited_cycles_tuned'] + v['wrench_cycles_tuned']}"
+            + (f", backed off to {v['backoff_factor']:.2f}" if v["best_hit_limits"] else ""))
     snippet = toml_snippet(res["gains"], note, pd=args.pd)
     if args.out:
         Path(args.out).write_text(snippet)
@@ -512,12 +594,24 @@ def run_hyper(args: argparse.Namespace) -> int:
          _fmt_stat(v["error_ratio"], spec=".3f") + f" (max {v['error_ratio']['max']:.3f})"],
         ["median joint jerk", "", "", _fmt_stat(v["jerk_ratio"], spec=".3f") + f" (max {v['jerk_ratio']['max']:.3f})"],
         ["targets touched", "{}/{}".format(*v["touched_shipped"]), "{}/{}".format(*v["touched_tuned"]), ""],
-        ["hold / limited cycles", "", f"{v['hold_cycles_tuned']} / {v['limited_cycles_tuned']}", ""],
+        ["cycles with a safety limit acting: hold / limiter / wrench",
+         " / ".join(str(sum(h[k] for h in v["limit_hits_per_seed_shipped"])) for k in ("hold", "limiter", "wrench")),
+         f"{v['hold_cycles_tuned']} / {v['limited_cycles_tuned']} / {v['wrench_cycles_tuned']}", ""],
         ["max cuff force (N), closest joint limit (deg)",
          f"{v['max_force_n_shipped']:.1f}, {v['limit_margin_deg_shipped']:.1f}",
          f"{v['max_force_n_tuned']:.1f}, {v['limit_margin_deg_tuned']:.1f}", ""],
     ]
     print_table(head, rows, "validation on the held-out subject, paired per seed")
+    head = ["back-off factor (1 = best candidate, 0 = shipped)", "power change (mean)",
+            *[f"seed {sd}: hold / limiter / wrench" for sd in v["seeds"]]]
+    rows = [[f"{b['factor']:.2f}", f"{b['power_change_mean'] * 100:+.1f} %",
+             *[f"{h['hold']} / {h['limiter']} / {h['wrench']}" for h in b["limit_hits_per_seed"]]]
+            for b in v["backoff"]]
+    print_table(head, rows, "safety limits on the held-out seeds (cycles in which each acted); the output is the "
+                "last row")
+    if v["best_hit_limits"]:
+        console.print(f"[yellow]the best candidate made a safety limit act on a held-out seed: backed off to "
+                      f"{v['backoff_factor']:.2f} of its step from the shipped gains[/]")
     console.print(f"training power ratio {res['train_power_ratio']:.3f} (best feasible of {res['n_feasible']} of "
                   f"{res['n_candidates']} candidates); held-out within constraints: {v['within_constraints']} "
                   f"{v['why']}; goal (-20 %, CI) met: {v['goal_met']}")

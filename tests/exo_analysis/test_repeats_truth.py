@@ -6,6 +6,7 @@ import math
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 from exo_analysis.repeats import base_subject, mean_ci, render_markdown, repeat_index, summarize
 from exo_analysis.truth import torque_rms_error
@@ -110,7 +111,7 @@ def test_paper_comparison_states_each_finding_and_the_factor_two_cells():
                    _paper_block(s, "B", 0.072, (80.0, 220.0, 230.0), 10.5, 8.0)]
     c = paper_comparison(summarize(blocks))
     assert [f["reproduced"] for f in c["findings"]] == [True, True, True, True]
-    assert c["within_factor_two"]["table2_sum_of_segment_ms"] == [6, 6]
+    assert c["within_factor_two"]["table2"] == [6, 6]
     assert c["within_factor_two"]["table2_rms"][0] < 6  # a quarter of the paper's: outside
     assert c["within_factor_two"]["table3_forearm"][1] == 6
     # unlike it: A jerks 2x, A already even, j3/j5 spread less under B
@@ -122,7 +123,8 @@ def test_paper_comparison_states_each_finding_and_the_factor_two_cells():
     assert [f["reproduced"] for f in c["findings"]] == [True, False, False, False]
     assert c["within_factor_two"]["table3_upper"] == [0, 6]
     md = "\n".join(render_markdown(summarize(blocks)))
-    assert "qualitative findings" in md and "**no**" in md and "Table III upper 0/6" in md
+    assert "qualitative findings" in md and "**no**" in md and "Table III 5/18: upper 0/6" in md
+    assert all(f["why"] for f in c["findings"][1:]) and not c["findings"][0]["why"]  # a reason for each "no"
 
 
 def test_paper_comparison_says_partly_when_only_some_subjects_show_it():
@@ -148,3 +150,26 @@ def test_paper_comparison_leaves_out_a_subject_held_throughout():
     c = paper_comparison(summarize(blocks))
     assert [f["reproduced"] for f in c["findings"]][:2] == [True, True]  # from S1 alone
     assert "qualitative findings" in "\n".join(render_markdown(summarize(blocks)))
+
+
+def test_findings_give_paired_means_with_intervals_over_repeats():
+    from exo_analysis.repeats import paper_comparison
+
+    blocks = []
+    for r in (1, 2, 3):
+        for s in ("S1", "S2"):
+            blocks += [_paper_block(f"{s}#r{r}", "A", 0.070, (80.0, 150.0, 300.0), 10.0, 5.0),
+                       _paper_block(f"{s}#r{r}", "B", 0.070 * (1.0 + 0.02 * r), (80.0, 220.0, 230.0), 10.0 + r, 8.0)]
+    c = paper_comparison(summarize(blocks))
+    err = {d["subject"]: d for d in c["per_subject"]["error"]}
+    assert err["S1"]["n"] == 3 and err["S1"]["mean"] == pytest.approx(1.04)
+    lo, hi = err["S1"]["ci95"]
+    assert lo < 1.04 < hi  # the ratio varies over the repeats: a real interval
+    jerk = {d["subject"]: d for d in c["per_subject"]["jerk"]}
+    assert jerk["S2"]["mean"] == pytest.approx(1.2)
+    j3 = {d["subject"]: d for d in c["per_subject"]["j3"]}
+    assert j3["S1"]["mean"] == pytest.approx(1.6)
+    even = {d["subject"]: d for d in c["per_subject"]["even"]}
+    assert even["S1"]["mean"] == pytest.approx(math.log(2.0) - math.log(230 / 220))
+    assert "S1 1.04 [" in c["findings"][0]["simulation"]
+    assert [f["reproduced"] for f in c["findings"]] == [True, True, True, True]

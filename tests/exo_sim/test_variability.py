@@ -81,3 +81,50 @@ def test_subjects_differ_and_repeats_vary():
         sim.set_cue(target_positions("right")[1], 3.0, 0)
         durations.append(sim.intent._T)
     assert np.std(durations) > 0.05  # trial-to-trial movement time (CV 14 % for S3)
+
+
+def test_own_pace_cuffs_and_co_contraction_per_subject():
+    from dataclasses import replace
+
+    from exo_sim.person import CUFFS, cuff_parameters
+
+    cfg0 = CFG.with_changes({"sim.variability": 0.0})
+    for name, sub in SUBJECTS.items():
+        sim = SimArm("right", cfg0, subject=name, seed=1)
+        sim.set_cue(target_positions("right")[1], 3.0, 0)
+        assert sim.intent._T == sub.movement_time_s < 3.0  # the person's own pace within the beat
+        sim.set_cue(target_positions("right")[0], 0.3, 0)
+        assert sim.intent._T == 0.3  # a shorter beat is obeyed
+        k = sub.co_contraction
+        assert np.allclose(sim.muscles.K, k * np.array(sub.stiffness_nm_per_rad))
+        assert np.allclose(sim.muscles.D, k * np.array(sub.damping_nms_per_rad))
+        for i, (s, m) in enumerate(zip(("upper", "forearm", "handle"), sub.cuff_scale, strict=True)):
+            assert sim._cuff[i][0] == CUFFS[s]["k0"] * m and cuff_parameters(sub)[s]["d0"] == CUFFS[s]["d0"]
+    follow = replace(SUBJECTS["S1"], movement_time_s=0.0)  # 0: spread the reach over the cue
+    from exo_sim.person import Intent
+
+    sim = SimArm("right", cfg0, subject="S1", seed=1)
+    it = Intent(sim.person, follow, start_posture("right"))
+    it.plan(target_positions("right")[1], 3.0, 0.0, sim.human_tip_position(), sim.tip_position())
+    assert it._T == 3.0
+
+
+def test_subject_parameters_are_validated():
+    from dataclasses import replace
+
+    import pytest
+
+    from exo_sim.person import validate_subject
+    from exo_ul8.errors import ConfigError
+
+    for sub in SUBJECTS.values():
+        assert validate_subject(sub) is sub
+    s1 = SUBJECTS["S1"]
+    for change, field in [({"co_contraction": 6.0}, "co_contraction"), ({"movement_time_s": 0.1}, "movement_time_s"),
+                          ({"cuff_scale": (1.0, 1.0)}, "cuff_scale"), ({"cuff_scale": (1.0, 1.0, 50.0)}, "cuff_scale"),
+                          ({"stiffness_nm_per_rad": (30.0,) * 6}, "stiffness_nm_per_rad"),
+                          ({"body_mass_kg": 300.0}, "body_mass_kg"), ({"sex": "x"}, "sex"),
+                          ({"variability": replace(s1.variability, via_sd_m=-0.01)}, "via_sd_m")]:
+        with pytest.raises(ConfigError, match=field):
+            validate_subject(replace(s1, **change))
+    assert validate_subject(replace(s1, movement_time_s=0.0)).movement_time_s == 0.0

@@ -197,3 +197,64 @@ def test_cli_prints_candidates_and_the_validation(capsys, tmp_path, monkeypatch)
                  "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
     assert d["validation"]["power_change"]["n"] == 3 and len(d["history"]) == d["n_candidates"]
+
+
+def _admittance_loop(train_hit_above: float, holdout_hit_above: float, hit_seed: int, kind: str = "n_limited"):
+    """Power and jerk fall with the shoulder admittance a = ln(kp1 / kp1 shipped); a safety limit acts
+    (``kind``: limiter, wrench or hold cycles) above ``train_hit_above`` on training seed 2 only, and
+    above ``holdout_hit_above`` on held-out seed ``hit_seed`` only."""
+    def evaluate(cfg, gains, subject, targets, seed, arm="right", settle_s=2.0):
+        a = math.log(gains.kp[0] / G0.kp[0])
+        bound = train_hit_above if seed == 2 else (holdout_hit_above if seed == hit_seed else math.inf)
+        hits = {kind: 7 if a > bound + 1e-9 else 0}
+        return H.Evaluation(power_mw=100.0 * math.exp(-a), power_per_sensor_mw={"upper": 1.0},
+                            task_error_m=0.02, touched=len(targets), n_moves=len(targets),
+                            jerk_median=10.0 * math.exp(-a), **{"n_hold": 0, **hits})
+    return evaluate
+
+
+@pytest.mark.parametrize("kind", ["n_limited", "n_wrench", "n_hold"])
+def test_a_limit_acting_on_any_training_seed_is_infeasible(monkeypatch, kind):
+    monkeypatch.setattr(H, "evaluate", _admittance_loop(0.3, math.inf, -1, kind))
+    one = H.fit_hyper(CFG, ["S1"], "S3", seed=1, budget=40, repeats=2, train_seeds=1)
+    two = H.fit_hyper(CFG, ["S1"], "S3", seed=1, budget=40, repeats=2, train_seeds=2)
+    a1, a2 = (math.log(r["gains"].kp[0] / G0.kp[0]) for r in (one, two))
+    assert a1 > 0.5  # seed 1 alone never hits: the search goes to the trust region's edge
+    assert 0.05 < a2 <= 0.3 + 1e-9  # a hit on seed 2 alone makes the candidate infeasible
+    assert two["train_seeds"] == [1, 2]
+    short = {"n_limited": "limiter", "n_wrench": "wrench", "n_hold": "hold"}[kind]
+    for c in two["history"]:
+        rows = c["per_subject"]["S1"]["per_seed"]
+        if any(r[short] for r in rows):
+            assert not c["feasible"] and c["objective"] >= H.REJECTED and "seed 2" in c["why"]
+    v = two["validation"]
+    assert v["within_constraints"] and not v["best_hit_limits"] and v["backoff_factor"] == 1.0
+    assert [h["seed"] for h in v["limit_hits_per_seed_tuned"]] == v["seeds"]
+    assert all(h["hold"] == h["limiter"] == h["wrench"] == 0 for h in v["limit_hits_per_seed_tuned"])
+
+
+def test_a_limit_acting_on_a_held_out_seed_backs_off_until_it_does_not(monkeypatch, capsys, tmp_path):
+    monkeypatch.setattr(H, "evaluate", _admittance_loop(math.inf, 0.3, 1002))
+    res = H.fit_hyper(CFG, ["S1"], "S3", seed=1, budget=40, repeats=3)
+    v = res["validation"]
+    a_best = math.log(H.Space(G0).gains(np.array(res["best"]["x"])).kp[0] / G0.kp[0])
+    a_out = math.log(res["gains"].kp[0] / G0.kp[0])
+    assert a_best > 0.4 and v["best_hit_limits"]
+    first = v["backoff"][0]
+    assert first["factor"] == 1.0 and first["limit_hit_cycles"] == 7
+    assert [h["limiter"] for h in first["limit_hits_per_seed"]] == [0, 7, 0]  # seed 1002 only
+    # backed off along the line to the shipped gains until no held-out seed hits
+    assert v["backoff"][-1]["limit_hit_cycles"] == 0 and v["backoff_factor"] < 1.0
+    assert a_out == pytest.approx(v["backoff_factor"] * a_best) and a_out <= 0.3 + 1e-9
+    assert all(b["limit_hit_cycles"] > 0 for b in v["backoff"][:-1])
+    assert v["limited_cycles_tuned"] == 0 and v["within_constraints"]
+    assert v["power_change"]["mean"] == pytest.approx(math.exp(-a_out) - 1.0)
+    # the CLI says so and prints the hits per seed
+    from exo_runtime.cli import main
+
+    monkeypatch.setattr(H, "evaluate", _admittance_loop(math.inf, 0.3, 1002))
+    assert main(["tune", "hyper", "--subjects", "S1", "--budget", "40", "--repeats", "3",
+                 "--state", str(tmp_path / "s.json")]) == 0
+    cap = capsys.readouterr()
+    assert "seed 1002: hold / limiter / wrench" in cap.out and "0 / 7 / 0" in cap.out
+    assert "backed off" in cap.err
