@@ -39,9 +39,10 @@ PAPER_NOTE = (
     "exoskeleton's admittance (dq = kp Γ̂, so a move costs about Σ_j dq_j² / kp_j): it is set by how fast the person "
     "moves and how hard they lead, so the subjects move at their own pace (0.7-1.4 s per reach within the 3 s "
     "beat), co-contract while leading (impedance 2-3x the relaxed one) and wear cuffs fitted tighter or looser, "
-    "each in its literature range and chosen to bring Table III to the paper (docs/tuning.md). What stays apart "
-    "is a scheme effect: the paper's subject 1 exchanged twice the power under scheme B (155 / 544 / 507 mW) as "
-    "under A, and the simulated schemes, which share one admittance, give the same power within a few per cent.")
+    "each in its literature range and chosen to bring Table III to the paper (docs/tuning.md); no metric is "
+    "scaled. What the simulated person does not reproduce is a scheme effect: the paper's subject 1 exchanged "
+    "about twice the power under scheme B (155 / 544 / 507 mW) as under A (89 / 176 / 345); the simulated schemes "
+    "share one admittance (B's first-order DC gain is A's kp) and differ by tens of per cent, not by 2x.")
 
 #: one honest sentence per finding, printed when the simulation does not reproduce it
 WHY_NOT = {

@@ -40,6 +40,10 @@ figures and the reasoning):
 * **Cuff fit** (``cuff_scale``): factors on :data:`CUFFS` for the upper-arm strap, the forearm strap
   and the grip on the handle (strap and soft tissue ~1-10 N/mm; a grasp stiffens with grip force,
   Hajian A. Z., Howe R. D., J. Biomech. Eng. 119:109-114, 1997). :func:`cuff_parameters`.
+* **Comfortable effort** (``lead_effort``): the active torque the person adds to their own gravity
+  compensation is at most this fraction of their strength per joint and direction (efforts below
+  15-30 % of maximum can be kept up through a task: Rohmert W., Int. Z. angew. Physiol. 18:123, 1960),
+  so an arm that lags or is held is not pushed with all of it.
 
 Every preset is checked by :func:`validate_subject` against :data:`SUBJECT_RANGES` at import.
 
@@ -147,6 +151,10 @@ class Subject:
     #: fit of the cuffs on this person: factors on :data:`CUFFS` (k0, c, kr, cr) for the upper-arm strap,
     #: the forearm strap and the grip on the handle (strap tightness, tissue, grip force)
     cuff_scale: tuple = (1.0, 1.0, 1.0)
+    #: comfortable effort: the active torque the person adds to their own gravity compensation to lead
+    #: the exoskeleton is at most this fraction of their strength per joint and direction (a person
+    #: does not push an arm that lags, or stopped, with all their strength)
+    lead_effort: float = 0.3
 
 
 _K_BASE = (30.0, 30.0, 15.0, 20.0, 3.0, 4.0, 4.0)
@@ -173,7 +181,7 @@ SUBJECTS: dict[str, Subject] = {
     "S3": Subject("S3", "male", 92.0, 1.86, 1.20, _scaled(_K_BASE, 1.4), _scaled(_D_BASE, 1.3), 0.010, 1.0, 0.006,
                   Variability(sdn=0.04, tremor_hz=11.0, tremor_nm=_scaled(_TREMOR_BASE, 1.5), duration_cv=0.14,
                               endpoint_sd_m=0.012, via_sd_m=0.044),
-                  movement_time_s=1.4, co_contraction=2.0, cuff_scale=(3.0, 1.0, 0.3)),
+                  movement_time_s=1.4, co_contraction=2.0, cuff_scale=(2.5, 1.0, 0.4)),
 }
 
 #: cuff interface (per sensor): translational k0 (N/m), stiffening length d0 (m): k = k0 (1 + (d/d0)^2),
@@ -192,7 +200,7 @@ SUBJECT_RANGES: dict[str, tuple[float, float]] = {
     "body_mass_kg": (40.0, 150.0), "height_m": (1.40, 2.10), "strength_scale": (0.3, 2.0),
     "stiffness_nm_per_rad": (0.5, 100.0), "damping_nms_per_rad": (0.01, 10.0), "aim_deadband_m": (0.0, 0.02),
     "correction_gain_per_s": (0.1, 10.0), "misalignment_m": (0.0, 0.03), "movement_time_s": (0.4, 3.0),
-    "co_contraction": (1.0, 4.0), "cuff_scale": (0.2, 10.0),
+    "co_contraction": (1.0, 4.0), "cuff_scale": (0.2, 10.0), "lead_effort": (0.05, 1.0),
 }
 
 
@@ -214,7 +222,7 @@ def validate_subject(sub: Subject) -> Subject:
         if not all(math.isfinite(x) and lo <= x <= hi for x in v):
             raise bad(f, v)
     for f in ("body_mass_kg", "height_m", "strength_scale", "aim_deadband_m", "correction_gain_per_s",
-              "misalignment_m", "co_contraction", "movement_time_s"):
+              "misalignment_m", "co_contraction", "movement_time_s", "lead_effort"):
         v = float(getattr(sub, f))
         lo, hi = SUBJECT_RANGES[f]
         if f == "movement_time_s" and v == 0.0:
@@ -417,7 +425,9 @@ class Intent:
 
 class Muscles:
     """Saturated joint impedance about the intent plus the person's own gravity compensation:
-    ``tau = clip((g(q) + K (q_d - q) + D (dq_d - dq)) (1 + sdn n) + tremor, -strength_neg, +strength_pos)``
+    ``tau = clip((g(q) + clip(K (q_d - q) + D (dq_d - dq), -e neg, e pos)) (1 + sdn n) + tremor, -neg, +pos)``
+    with ``pos`` / ``neg`` the strength (:func:`strength_limits`) and ``e`` the comfortable lead effort
+    (``Subject.lead_effort``)
     (N·m); ``n`` and ``tremor`` are advanced once per control period by :meth:`advance` (zero
     without an ``rng`` or with ``variability`` 0)."""
 
@@ -425,6 +435,7 @@ class Muscles:
         self.K = subject.co_contraction * np.array(subject.stiffness_nm_per_rad, dtype=float)
         self.D = subject.co_contraction * np.array(subject.damping_nms_per_rad, dtype=float)
         self.tau_pos, self.tau_neg = strength_limits(subject)
+        self.lead_pos, self.lead_neg = subject.lead_effort * self.tau_pos, subject.lead_effort * self.tau_neg
         self.v = subject.variability
         self.rng = rng
         self.scale = float(variability) if rng is not None else 0.0
@@ -447,7 +458,8 @@ class Muscles:
 
     def torque(self, gravity: np.ndarray, q: np.ndarray, dq: np.ndarray, q_d: np.ndarray,
                dq_d: np.ndarray, t_s: float = 0.0) -> np.ndarray:
-        tau = gravity + self.K * (q_d - q) + self.D * (dq_d - dq)
+        lead = np.clip(self.K * (q_d - q) + self.D * (dq_d - dq), -self.lead_neg, self.lead_pos)
+        tau = gravity + lead
         if self.scale > 0.0:
             tau = tau * self._gain + self.tremor_amp * np.sin(self._w * t_s + self.phase)
         return np.clip(tau, -self.tau_neg, self.tau_pos)

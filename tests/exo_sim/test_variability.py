@@ -128,3 +128,18 @@ def test_subject_parameters_are_validated():
         with pytest.raises(ConfigError, match=field):
             validate_subject(replace(s1, **change))
     assert validate_subject(replace(s1, movement_time_s=0.0)).movement_time_s == 0.0
+
+
+def test_lead_effort_bounds_the_active_torque_and_gravity_is_kept():
+    from exo_sim.person import strength_limits
+
+    sub = SUBJECTS["S3"]
+    m = Muscles(sub, None, 0.0)
+    pos, neg = strength_limits(sub)
+    g = np.full(7, 0.5)
+    far = m.torque(g, np.zeros(7), np.zeros(7), np.full(7, 2.0), np.full(7, 5.0))  # arm far behind the intent
+    assert np.allclose(far, np.minimum(g + sub.lead_effort * pos, pos))
+    back = m.torque(g, np.zeros(7), np.zeros(7), np.full(7, -2.0), np.full(7, -5.0))
+    assert np.allclose(back, np.maximum(g - sub.lead_effort * neg, -neg))
+    near = m.torque(g, np.zeros(7), np.zeros(7), np.full(7, 1e-3), np.zeros(7))  # small lead: the impedance
+    assert np.allclose(near, g + m.K * 1e-3)
