@@ -37,8 +37,9 @@ PAPER_NOTE = (
     "the paper's number); it comes to the paper's range through the path curvature of a reach (exo_sim/person.py, "
     "via_sd_m), the one variability parameter set to the paper. Table III is the work the person does to move the "
     "exoskeleton's admittance (dq = kp Γ̂, so a move costs about Σ_j dq_j² / kp_j): it is set by how fast the person "
-    "moves and how hard they lead, so the subjects move at their own pace (0.7-1.4 s per reach within the 3 s "
-    "beat), co-contract while leading (impedance 2-3x the relaxed one) and wear cuffs fitted tighter or looser, "
+    "moves and how hard they lead, so the subjects move at their own pace (0.7-1.8 s per reach within the 3 s "
+    "beat), co-contract while leading (impedance 1.5-3x the relaxed one), with a comfortable effort, and wear "
+    "cuffs fitted tighter or looser, "
     "each in its literature range and chosen to bring Table III to the paper (docs/tuning.md); no metric is "
     "scaled. What the simulated person does not reproduce is a scheme effect: the paper's subject 1 exchanged "
     "about twice the power under scheme B (155 / 544 / 507 mW) as under A (89 / 176 / 345); the simulated schemes "
@@ -48,7 +49,7 @@ PAPER_NOTE = (
 WHY_NOT = {
     "error": "Both schemes of a repeat meet the same drawn paths (paired seeds), so the gap is the schemes' own: "
              "scheme B's reference has one low-pass more (the first-order lag of eq. 19-20), which most likely "
-             "smooths the curved own-pace reaches (0.7-1.4 s) and shortens their excursion from the straight "
+             "smooths the curved own-pace reaches (0.7-1.8 s) and shortens their excursion from the straight "
              "segment; this mechanism is inferred, not isolated.",
     "jerk": "Scheme A's torque estimate is low-passed at 3 Hz (reference.pd.filter_hz) and drives eq. 18 "
             "directly, plus a derivative term, while scheme B's Kalman estimate passes through the first-order lag "

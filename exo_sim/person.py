@@ -181,7 +181,7 @@ SUBJECTS: dict[str, Subject] = {
     "S3": Subject("S3", "male", 92.0, 1.86, 1.20, _scaled(_K_BASE, 1.4), _scaled(_D_BASE, 1.3), 0.010, 1.0, 0.006,
                   Variability(sdn=0.04, tremor_hz=11.0, tremor_nm=_scaled(_TREMOR_BASE, 1.5), duration_cv=0.14,
                               endpoint_sd_m=0.012, via_sd_m=0.044),
-                  movement_time_s=1.4, co_contraction=2.0, cuff_scale=(2.5, 1.0, 0.4)),
+                  movement_time_s=1.8, co_contraction=1.5, cuff_scale=(2.5, 1.0, 0.4), lead_effort=0.2),
 }
 
 #: cuff interface (per sensor): translational k0 (N/m), stiffening length d0 (m): k = k0 (1 + (d/d0)^2),

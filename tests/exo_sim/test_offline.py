@@ -19,6 +19,8 @@ def _check(out: dict, cfg) -> None:
     assert (np.abs(out["dq"]) <= cfg["limits.dq_max"] + 1e-9).all()
     # the person does (net positive) work on the exoskeleton through the cuffs
     assert sum(np.sum(out["power"][s]) for s in SENSORS) > 0
+    # and leads it with forces clear of the wrench limit (the person's comfortable effort)
+    assert max(out["max_force_N"].values()) < 0.8 * cfg["safety.max_wrench_force"], out["max_force_N"]
 
 
 @pytest.mark.parametrize("scheme", ["A", "B"])
