@@ -47,10 +47,10 @@ PAPER_NOTE = (
 
 #: one honest sentence per finding, printed when the simulation does not reproduce it
 WHY_NOT = {
-    "error": "Both schemes of a repeat meet the same drawn paths (paired seeds), so the gap is the schemes' own: "
-             "scheme B's reference has one low-pass more (the first-order lag of eq. 19-20), which most likely "
-             "smooths the curved own-pace reaches (0.7-1.8 s) and shortens their excursion from the straight "
-             "segment; this mechanism is inferred, not isolated.",
+    "error": "The two schemes of a repeat start from the same drawn person, but the closed loops drift apart "
+             "within a reach (visual correction, motor noise), so one repeat's B / A ratio swings from run to run "
+             "(0.77-1.31 over three main-job runs of this round) beyond the paper's 0.89-1.04; only repeats "
+             "(exo trial --repeats K) give its interval, and a systematic gap is not shown by one run.",
     "jerk": "Scheme A's torque estimate is low-passed at 3 Hz (reference.pd.filter_hz) and drives eq. 18 "
             "directly, plus a derivative term, while scheme B's Kalman estimate passes through the first-order lag "
             "of eq. 19-20 as well; with A's filter at 1.5 Hz and kd 0 the simulated jerk equals B's (S1: 5.5 "
