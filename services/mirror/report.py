@@ -104,7 +104,7 @@ def load_mirror_recording(path: str | Path, leader: str | None = None) -> Mirror
 
     p = Path(path)
     topics = [keys.sensors(a) for a in ARMS] + [keys.reference(a) for a in ARMS] + [keys.mirror(a) for a in ARMS]
-    topics += [keys.status(a, "reference") for a in ARMS] + [keys.CUE]
+    topics += [keys.status(a, svc) for a in ARMS for svc in ("reference", "sensor_io")] + [keys.CUE]
     raw: dict[str, list[tuple[int, Any]]] = {t: [] for t in topics}
     statuses: list[tuple[int, Status]] = []
     cues: list[tuple[int, Cue]] = []
@@ -204,10 +204,15 @@ def compute_mirror_report(rec: MirrorRecording) -> dict[str, Any]:
     # engagement
     i_first = int(np.argmax(mirror_ref))
     t_first_log = int(fr.log_ns[i_first])
-    engaged_logs = [t for t, s in rec.statuses if s.code == "mirror_engaged" and t >= t_first_log]
+    # engagements: changes of the follower reference's Status to mirror_engaged (Status repeats every
+    # second). The session re-arms an engagement that the follower's sensor_io refused: the last one is
+    # the one that stood (tracking is measured from it; the ramp figures below are of the first ramp)
+    ref_st = [(t, s) for t, s in rec.statuses if s.service == "reference"]
+    engaged_logs = [t for (t, s), (_t0, prev) in zip(ref_st[1:], ref_st[:-1], strict=True)
+                    if s.code == "mirror_engaged" and prev.code != "mirror_engaged" and t >= t_first_log]
     used = associate_targets(tg.log_ns, tg.t_ns, fr.log_ns, fr.t_ns)
     if engaged_logs:
-        t_engaged_log = engaged_logs[0]
+        t_engaged_log = engaged_logs[-1]
         i_eng = int(np.searchsorted(fr.log_ns, t_engaged_log))
         i_eng = min(i_eng, len(fr) - 1)
     else:
@@ -271,10 +276,14 @@ def compute_mirror_report(rec: MirrorRecording) -> dict[str, Any]:
     lo = np.argsort(ls.log_ns, kind="stable")
     skew = (interpolate_at(ls.log_ns[lo], ls.t_ns[lo][:, None].astype(float), fs.log_ns[idx])[:, 0] - fs.t_ns[idx]) \
         if idx.size else np.zeros(0)
-    holds: list[tuple[int, str, str]] = []  # the follower's holds once it ran in mirror mode (deduplicated)
+    # the follower's holds once it ran in mirror mode, per service (deduplicated); sensor_io's
+    # ``reference_hold`` only follows the reference's own hold
+    holds: list[tuple[int, str, str, str]] = []
     for t, st in rec.statuses:
-        if st.state == "hold" and t >= t_first_log and (not holds or holds[-1][1:] != (st.code, st.detail)):
-            holds.append((t, st.code, st.detail))
+        if st.state not in ("hold", "fault") or t < t_first_log or st.code == "reference_hold":
+            continue
+        if not any(h[1:] == (st.service, st.code, st.detail) for h in holds[-2:]):
+            holds.append((t, st.service, st.code, st.detail))
     rep: dict[str, Any] = {
         "recording": str(rec.path), "leader": L, "follower": F, "assist": lim["assist"],
         "rate_hz": lim["rate_hz"],
@@ -297,7 +306,7 @@ def compute_mirror_report(rec: MirrorRecording) -> dict[str, Any]:
                    "all_ok": pos_ok and vel_ratio <= 1.0 + 1e-9 and acc_ratio <= 1.0 + 1e-6},
         "engagement": engagement,
         "clock_skew_ms": _pct(np.abs(skew) / 1e6),
-        "follower_holds": [{"code": c, "detail": d} for _t, c, d in holds],
+        "follower_holds": [{"service": svc, "code": c, "detail": d} for _t, svc, c, d in holds],
     }
     rep["_arrays"] = {"t_s": t_win_s, "e_q_deg": np.degrees(e_q), "e_tip_mm": 1e3 * e_tip, "tip_leader": tip_l,
                       "tip_follower_reflected": tip_f_reflected, "latency_ms": lat_ms_a}
@@ -413,7 +422,7 @@ def render_markdown(rep: dict[str, Any], figures: list[str], session: dict | Non
               f"| arms' sample clocks at the same log time, \\|skew\\| p99 | {_num(rep['clock_skew_ms']['p99'])} ms |",
               ""]
     if rep["follower_holds"]:
-        held = "; ".join(f"`{h['code']}` {h['detail']}".strip() for h in rep["follower_holds"])
+        held = "; ".join(f"{h['service']} `{h['code']}` {h['detail']}".strip() for h in rep["follower_holds"])
         lines += [f"Follower holds after it first ran in mirror mode (Status): {held}", ""]
     lines += ["Definitions: docs/mirror.md (section Report).", ""]
     return "\n".join(lines)

@@ -146,12 +146,16 @@ class MirrorSession:
         self.timing = timing
         self.cond = threading.Condition()
         self.f_status: Status | None = None
+        #: the follower's sensor_io Status since the last re-arm (its guard checks every command on its
+        #: own: a refusal holds the drives while the reference may still run in mirror mode)
+        self.io_status: Status | None = None
         self.f_mode: str | None = None
         self._estop = session.declare_publisher(keys.ESTOP)
         self._seq = 10_000
         self.engaged = False
         self.failure: str | None = None  #: set by the sample thread, raised by the session's thread
         self._subs = [session.declare_subscriber(keys.status(self.follower, "reference"), self._on_status),
+                      session.declare_subscriber(keys.status(self.follower, "sensor_io"), self._on_io_status),
                       session.declare_subscriber(keys.reference(self.follower), self._on_reference)]
 
     def close(self) -> None:
@@ -169,6 +173,26 @@ class MirrorSession:
             self.f_status = st
             self.cond.notify_all()
 
+    def _on_io_status(self, sample: zenoh.Sample) -> None:
+        try:
+            st = Status.decode(sample.payload.to_bytes())
+        except ExoError:
+            return
+        if st.arm != self.follower:
+            return
+        with self.cond:
+            self.io_status = st
+            self.cond.notify_all()
+
+    def _io_refused(self) -> str | None:
+        """Why the follower's sensor_io holds on its own (its guard refused a command, a stale stream, a
+        wrench...), or None. ``reference_hold`` (it follows the reference's hold) and ``not_armed`` are
+        the reference's business, seen in its own Status."""
+        st = self.io_status
+        if st is not None and st.state in ("hold", "fault") and st.code not in ("reference_hold", "not_armed"):
+            return f"{st.code} {st.detail}".strip()
+        return None
+
     def _on_reference(self, sample: zenoh.Sample) -> None:
         try:
             self.f_mode = JointReference.decode(sample.payload.to_bytes()).mode
@@ -181,11 +205,16 @@ class MirrorSession:
                               source="mirror-session", reason=reason).encode())
 
     def arm_follower(self, attempts: int = 20) -> None:
-        """Re-arm the follower and wait (sample clock) until it reports ``mirror_engaged``."""
+        """Re-arm the follower and wait (sample clock) until its reference reports ``mirror_engaged`` and
+        its sensor_io moves the drives (Status ``ok``). If sensor_io's guard refuses the engagement (e.g.
+        a ramp command that came too late for its cycle, then the next one is more than one cycle's
+        acceleration from rest), the follower is held and armed again: the session is the operator here,
+        and every attempt is its explicit re-arm."""
         engage_wait_ns = int(8e9)
-        for _ in range(attempts):
+        for attempt in range(attempts):
             with self.cond:
                 self.f_status = None
+                self.io_status = None
             self._put_estop(self.follower, False, "mirror session: engage the follower")
             t_end = self.runner.now_ns() + int(0.2e9)
 
@@ -200,11 +229,19 @@ class MirrorSession:
             t_end = self.runner.now_ns() + engage_wait_ns
 
             def settled(_s: SensorSample) -> bool:
-                st = self.f_status
-                return st is not None and (st.code == "mirror_engaged" or st.state == "hold")
+                st, io = self.f_status, self.io_status
+                if self._io_refused() is not None or (st is not None and st.state == "hold"):
+                    return True
+                return st is not None and st.code == "mirror_engaged" and io is not None and io.state == "ok"
 
             self.runner.wait_until(t_end, every=settled)
             st = self.f_status
+            refused = self._io_refused()
+            if refused is not None:
+                log.warning("%s sensor_io refused the engagement (attempt %d): %s; holding and arming again",
+                            self.follower, attempt + 1, refused)
+                self._put_estop(self.follower, True, f"mirror session: sensor_io refused the engagement: {refused}")
+                continue
             if st is not None and st.code == "mirror_engaged":
                 self.engaged = True
                 return
@@ -241,10 +278,17 @@ class MirrorSession:
                                 best[0], best[1]))
 
     def _follower_failed(self) -> bool:
-        """(sample thread) True once the engaged follower holds; the reason goes to :attr:`failure`."""
+        """(sample thread) True once the engaged follower holds, in its reference or in its sensor_io;
+        the reason goes to :attr:`failure`."""
+        if not self.engaged:
+            return False
         st = self.f_status
-        if self.engaged and st is not None and st.state == "hold":
+        if st is not None and st.state == "hold":
             self.failure = f"the {self.follower} arm holds: {st.code} {st.detail}"
+            return True
+        refused = self._io_refused()
+        if refused is not None:
+            self.failure = f"the {self.follower} arm's sensor_io holds: {refused}"
             return True
         return False
 

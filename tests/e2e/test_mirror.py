@@ -49,14 +49,21 @@ def session(tmp_path_factory):
     d = out / "e2e"
     cfg = load_config(d / "mirror_config.toml").arm(FOLLOWER)
     refs = {m.seq: m for _t, m, _l in iter_decoded(d / "mirror.mcap", [keys.reference(FOLLOWER)])}
+    ref_log = {m.seq: lt for _t, m, lt in iter_decoded(d / "mirror.mcap", [keys.reference(FOLLOWER)])}
     sensors = {a: {m.seq: m for _t, m, _l in iter_decoded(d / "mirror.mcap", [keys.sensors(a)])}
                for a in (LEADER, FOLLOWER)}
     statuses = [(lt, m) for _t, m, lt in iter_decoded(d / "mirror.mcap", [keys.status(FOLLOWER, "reference")])]
-    return d, cfg, refs, sensors, statuses
+    # the engagement that stood: the session holds and re-arms one that the follower's sensor_io refused
+    # (Status repeats every second: an engagement is a change to mirror_engaged)
+    engaged = [lt for (lt, st), (_l0, prev) in zip(statuses[1:], statuses[:-1], strict=True)
+               if st.code == "mirror_engaged" and prev.code != "mirror_engaged"]
+    assert engaged, "the follower never reported mirror_engaged"
+    engaged_seq = min(s for s, lt in ref_log.items() if lt >= engaged[-1])
+    return d, cfg, refs, sensors, statuses, engaged_seq
 
 
 def test_leader_visited_three_targets_and_the_follower_mirrored_them(session):
-    d, _cfg, refs, _sensors, _st = session
+    d, _cfg, refs, _sensors, _st, _eng = session
     moves = json.loads((d / "moves.json").read_text())
     assert {m["target"] for m in moves if m["phase"] == "reach"} >= {1, 2, 3}
     assert all(m["touched"] for m in moves), moves
@@ -64,11 +71,10 @@ def test_leader_visited_three_targets_and_the_follower_mirrored_them(session):
 
 
 def test_follower_tip_tracks_the_mirrored_leader_tip_within_1cm_rms(session):
-    d, _cfg, refs, sensors, _st = session
+    d, _cfg, refs, sensors, _st, engaged_seq = session
     # independent of the report: sample k of both arms has the same sample time in the simulation
     models = {a: ArmModel.load(a) for a in (LEADER, FOLLOWER)}
-    first = min(s for s, r in refs.items() if r.mode == "mirror")
-    seqs = [s for s, r in sorted(refs.items()) if s >= first + 100 and r.mode == "mirror"
+    seqs = [s for s, r in sorted(refs.items()) if s >= engaged_seq and r.mode == "mirror"
             and s in sensors[LEADER] and s in sensors[FOLLOWER]]
     assert len(seqs) > 2000
     err = np.array([np.linalg.norm(SAGITTAL_M @ models[FOLLOWER].tip_position(sensors[FOLLOWER][s].q)
@@ -80,7 +86,7 @@ def test_follower_tip_tracks_the_mirrored_leader_tip_within_1cm_rms(session):
 
 
 def test_no_follower_limit_is_ever_exceeded(session):
-    _d, cfg, refs, _s, _st = session
+    _d, cfg, refs, _s, _st, _eng = session
     q_min, q_max = cfg["limits.q_min"], cfg["limits.q_max"]
     dq_max, dv = cfg["limits.dq_max"], cfg["limits.ddq_max"] * cfg.dt
     seqs = sorted(refs)
@@ -95,7 +101,7 @@ def test_no_follower_limit_is_ever_exceeded(session):
 
 
 def test_follower_never_moves_faster_than_its_velocity_limit_at_engagement(session):
-    _d, cfg, refs, sensors, statuses = session
+    _d, cfg, refs, sensors, statuses, _eng = session
     first = min(s for s, r in refs.items() if r.mode == "mirror")
     t_first_log = next(lt for lt, st in statuses if st.code == "mirror_engaging")
     engaged_log = next(lt for lt, st in statuses if st.code == "mirror_engaged" and lt >= t_first_log)
