@@ -52,7 +52,6 @@ Limits: :mod:`.limits`; parameters: :mod:`.params`.
 from __future__ import annotations
 
 import logging
-import math
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -105,17 +104,17 @@ class ReferenceGenerator:
     def __init__(self, cfg: Any):
         self._p = ReferenceParams.from_config(cfg)
         self._limiter = self._make_limiter(self._p)
+        self._k = _Consts(self._p)
+        # The state is kept as 7-element float lists: the per-cycle arithmetic on them is scalar float
+        # arithmetic in the order of the array formulation (the same IEEE double results) at a fraction
+        # of the cost of ~40 numpy calls on 7-vectors (docs in :meth:`step`).
         n = N_JOINTS
-        self._dq_new = np.zeros(n)
-        self._q = np.zeros(n)  # q_ref[k]: the reference the next step returns (rad)
-        self._dq = np.zeros(n)  # dq_ref[k-1] (rad/s)
-        self._gf = np.zeros(n)  # scheme-A filtered torque Γ̃ (N·m)
-        self._dgf = np.zeros(n)  # Γ̃[k] - Γ̃[k-1]
-        self._tmp = np.zeros(n)
-        self._ones = np.ones(n)
-        self._g_last = np.zeros(n)  # last (saturated) Γ̂ seen while armed (N·m)
-        self._anchor = np.zeros(n)  # scheme-B "position" anchor q_a (rad)
-        self._v = np.zeros(n)
+        self._q = [0.0] * n  # q_ref[k]: the reference the next step returns (rad)
+        self._dq = [0.0] * n  # dq_ref[k-1] (rad/s)
+        self._gf = [0.0] * n  # scheme-A filtered torque Γ̃ (N·m)
+        self._dgf = [0.0] * n  # Γ̃[k] - Γ̃[k-1]
+        self._g_last = [0.0] * n  # last (saturated) Γ̂ seen while armed (N·m)
+        self._anchor = [0.0] * n  # scheme-B "position" anchor q_a (rad)
         self._state = "hold"
         self._reason = "not armed"
         self._has_pose = False  # False until a pose was frozen or armed
@@ -143,12 +142,12 @@ class ReferenceGenerator:
     @property
     def q_ref(self) -> np.ndarray:
         """The reference the next :meth:`step` returns (rad), a copy (zeros before any pose is known)."""
-        return self._q.copy()
+        return np.array(self._q)
 
     @property
     def dq_ref(self) -> np.ndarray:
         """The last commanded velocity (rad/s), a copy (0 in hold)."""
-        return self._dq.copy()
+        return np.array(self._dq)
 
     # -- transitions
     def _clip_pose(self, q_measured: Any) -> tuple[np.ndarray, np.ndarray] | None:
@@ -169,12 +168,10 @@ class ReferenceGenerator:
         pose = self._clip_pose(q_measured)
         if pose is None:
             raise SafetyError(f"cannot arm at a non-finite measured pose {np.asarray(q_measured).tolist()}")
-        self._q[:] = pose[0]
-        self._dq[:] = 0.0
-        self._gf[:] = 0.0
-        self._dgf[:] = 0.0
-        self._g_last[:] = 0.0
-        self._anchor[:] = self._q
+        n = N_JOINTS
+        self._q = pose[0].tolist()
+        self._dq, self._gf, self._dgf, self._g_last = [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n
+        self._anchor = list(self._q)
         self._has_pose = True
         log.info("armed (scheme %s) at %s", self._p.scheme, np.round(self._q, 4).tolist())
         self._state, self._reason = "armed", ""
@@ -189,11 +186,11 @@ class ReferenceGenerator:
             return
         pose = self._clip_pose(q_measured)
         if pose is not None:
-            self._q[:], self._hold_limited[:] = pose
+            self._q, self._hold_limited[:] = pose[0].tolist(), pose[1]
             self._has_pose = True
         else:
             self._hold_limited[:] = False
-        self._dq[:] = 0.0
+        self._dq = [0.0] * N_JOINTS
         log.warning("hold: %s", reason)
         self._state, self._reason = "hold", str(reason)
 
@@ -213,7 +210,8 @@ class ReferenceGenerator:
         limits: q_ref can never be outside them, and jumping into them would move the arm."""
         p = ReferenceParams.from_config(cfg)
         if self._has_pose:
-            out = np.nonzero((self._q < p.q_min) | (self._q > p.q_max))[0]
+            q = np.array(self._q)
+            out = np.nonzero((q < p.q_min) | (q > p.q_max))[0]
             if out.size:
                 j = int(out[0])
                 key = "limits.q_min" if self._q[j] < p.q_min[j] else "limits.q_max"
@@ -231,11 +229,12 @@ class ReferenceGenerator:
                                        for k in ("q_min", "q_max", "dq_max", "ddq_max"))):
             self._limiter = self._make_limiter(p)
         self._p = p
+        self._k = _Consts(p)
         was_pos = old.scheme == "B" and old.output == "position"
         is_pos = p.scheme == "B" and p.output == "position"
         if is_pos and not was_pos and self._state == "armed":
             # bumpless entry into the position reading: equilibrium placed so that v_des stays dq_ref
-            self._anchor[:] = self._q - p.gain * self._g_last + self._dq * p.coast
+            self._anchor = (np.array(self._q) - p.gain * np.array(self._g_last) + np.array(self._dq) * p.coast).tolist()
         if old.scheme != p.scheme:
             log.info("reference scheme %s -> %s (bumpless)", old.scheme, p.scheme)
 
@@ -259,51 +258,53 @@ class ReferenceGenerator:
             gamma = np.asarray(gamma, dtype=np.float64)
             if gamma.shape != (N_JOINTS,):
                 raise SafetyError(f"gamma: expected shape ({N_JOINTS},), got {gamma.shape}")
-        g = self._g_last
-        g[:] = gamma
-        np.minimum(g, GAMMA_ABS_MAX, out=g)  # NaN propagates through both
-        np.maximum(g, -GAMMA_ABS_MAX, out=g)
-        if not math.isfinite(np.dot(g, self._ones)):
-            self.hold(q_measured, "non-finite torque estimate")
-            return self._hold_output(q_measured)
-        # scheme-A filter, kept warm whichever scheme runs: Γ̃ += (1 - a)(Γ̂ - Γ̃)
-        gf, d, v = self._gf, self._dgf, self._v
-        np.subtract(g, gf, out=d)
-        d *= p.one_minus_a  # Γ̃[k] - Γ̃[k-1]
-        gf += d
+        elif gamma.dtype != np.float64:
+            gamma = gamma.astype(np.float64)
+        k = self._k
+        M = GAMMA_ABS_MAX
+        g = []
+        for x in gamma.tolist():
+            if x != x:  # NaN (an infinity saturates below, as np.minimum/np.maximum did)
+                self.hold(q_measured, "non-finite torque estimate")
+                return self._hold_output(q_measured)
+            g.append(M if not x < M else (x if x > -M else -M))
+        self._g_last = g
+        # Scalar float arithmetic, each expression in the order of the former array code (one IEEE double
+        # operation per numpy call), so the results are the same bits.
+        # scheme-A filter, kept warm whichever scheme runs: Γ̃[k] - Γ̃[k-1] = (1 - a)(Γ̂ - Γ̃[k-1])
+        oma = p.one_minus_a
+        d = [(gj - fj) * oma for gj, fj in zip(g, self._gf, strict=True)]
+        gf = [fj + dj for fj, dj in zip(self._gf, d, strict=True)]
+        self._gf, self._dgf = gf, d
+        q = self._q
         if p.scheme == "A":
-            np.multiply(d, p.kd_dt, out=v)
-            np.multiply(gf, p.kp, out=self._tmp)
-            v += self._tmp
+            v = [dj * kdj + fj * kpj for dj, kdj, fj, kpj in zip(d, k.kd_dt, gf, k.kp, strict=True)]
         elif p.output == "velocity":
-            np.multiply(p.e_fo, self._dq, out=v)  # y[k] = dq_ref[k-1]
-            np.multiply(p.b_fo, g, out=self._tmp)
-            v += self._tmp  # y[k+1]
+            # y[k+1] = e y[k] + b Γ̂ with y[k] = dq_ref[k-1]
+            v = [ej * yj + bj * gj for ej, yj, bj, gj in zip(k.e_fo, self._dq, k.b_fo, g, strict=True)]
         else:
-            a = self._anchor
-            np.subtract(self._q, a, out=v)  # y[k]
-            v *= p.e_fo
-            np.multiply(p.b_fo, g, out=self._tmp)
-            v += self._tmp  # y[k+1]
-            v += a  # q_des[k+1]
-            v -= self._q
-            v *= p.inv_dt
+            inv_dt = p.inv_dt
+            # y[k] = q_ref[k] - q_a; y[k+1] = e y[k] + b Γ̂; v = (q_a + y[k+1] - q_ref[k]) / Δt
+            v = [((((qj - aj) * ej) + bj * gj) + aj - qj) * inv_dt
+                 for qj, aj, ej, bj, gj in zip(q, self._anchor, k.e_fo, k.b_fo, g, strict=True)]
         if target is not None:
-            self._blend_target(v, target)
-        dq = self._dq_new
-        limited = self._limiter(v, self._q, self._dq, dq)
-        q_out = self._q.copy()
-        np.multiply(dq, p.dt, out=v)
-        self._q += v
-        np.maximum(self._q, p.q_min, out=self._q)  # rounding only: the limiter keeps q inside
-        np.minimum(self._q, p.q_max, out=self._q)
-        self._dq_new, self._dq = self._dq, dq
-        return q_out, dq.copy(), limited, "admittance" if target is None else "mirror"
+            va = np.array(v)
+            self._blend_target(va, target)
+            v = va.tolist()
+        dq, limited = self._limiter.limit(v, q, self._dq)
+        dt = p.dt
+        q_new = []
+        for qj, dqj, lo, hi in zip(q, dq, k.q_min, k.q_max, strict=True):
+            x = qj + dqj * dt
+            x = x if x > lo else lo  # rounding only: the limiter keeps q inside
+            q_new.append(x if x < hi else hi)
+        self._q, self._dq = q_new, dq
+        return np.array(q), np.array(dq), np.array(limited, dtype=bool), "admittance" if target is None else "mirror"
 
     def _blend_target(self, v_des: np.ndarray, target: TrackingTarget) -> None:
         """Mirror blend in place: v_des <- (1 - assist) v_des + assist (dq_t + v_spring) (module docstring)."""
         p = self._p
-        e = target.q - self._q
+        e = target.q - np.array(self._q)
         dist = np.abs(e)
         speed = np.minimum(p.k_track * dist, braking_speed(dist, p.dt, p.dv))
         v_track = target.dq + np.copysign(speed, e)
@@ -319,9 +320,20 @@ class ReferenceGenerator:
             pose = self._clip_pose(q_measured)
             if pose is None:
                 raise SafetyError("hold without a known pose and a non-finite measured pose")
-            self._q[:], self._hold_limited[:] = pose
+            self._q, self._hold_limited[:] = pose[0].tolist(), pose[1]
             self._has_pose = True
-        return self._q.copy(), np.zeros(N_JOINTS), self._hold_limited.copy(), "hold"
+        return np.array(self._q), np.zeros(N_JOINTS), self._hold_limited.copy(), "hold"
+
+
+class _Consts:
+    """The per-joint parameters of :class:`ReferenceParams` the step uses, as float lists."""
+
+    __slots__ = ("kp", "kd_dt", "e_fo", "b_fo", "q_min", "q_max")
+
+    def __init__(self, p: ReferenceParams):
+        self.kp, self.kd_dt = p.kp.tolist(), p.kd_dt.tolist()
+        self.e_fo, self.b_fo = p.e_fo.tolist(), p.b_fo.tolist()
+        self.q_min, self.q_max = p.q_min.tolist(), p.q_max.tolist()
 
 
 def _check_target(target: TrackingTarget) -> TrackingTarget:

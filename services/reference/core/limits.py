@@ -15,6 +15,8 @@ Limits (:func:`limit_velocity`, every admittance cycle, for ANY input): with dv 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from exo_ul8 import N_JOINTS
@@ -51,7 +53,8 @@ def limit_velocity(
 
 
 class VelocityLimiter:
-    """Per-cycle velocity limiter with preallocated buffers.
+    """Per-cycle velocity limiter (constants precomputed at construction; the per-cycle path,
+    :meth:`limit`, is scalar float arithmetic on 7-element lists).
 
     Admissible velocities for the cycle starting at q with previous velocity dq_prev:
     |dq| <= dq_max, |dq - dq_prev| <= ddq_max Δt, -braking_speed(q - q_min) <= dq <= braking_speed(q_max - q);
@@ -75,64 +78,73 @@ class VelocityLimiter:
         self._k8 = 8.0 / (self._dv * self.dt)  # 8 / (dv Δt): room -> 8 R / dv
         self._hdv = 0.5 * self._dv
         self._vmax = np.stack([np.asarray(dq_max, dtype=np.float64)] * 2)
-        self._room = np.zeros((2, N_JOINTS))
-        self._n = np.zeros((2, N_JOINTS))
-        self._t = np.zeros((2, N_JOINTS))
-        self._cap = np.zeros((2, N_JOINTS))
-        self._lo = np.zeros(N_JOINTS)
-        self._bad = np.zeros(N_JOINTS, dtype=bool)
-        self._near = np.zeros((2, N_JOINTS), dtype=bool)
-        self._gap = np.zeros(N_JOINTS)
         # Rooms at or beyond the braking distance from dq_max cannot make the braking bound bind
         # (braking_speed(room) >= dq_max there), so the bound is only evaluated when a joint is closer.
         vmax = self._vmax
         n = np.floor(vmax / self._dv)
         self._room_free = self.dt * (vmax + n * vmax - self._dv * n * (n + 1) / 2) * (1 + 1e-9) + 1e-12
         self._first = True  # the first call after (re)configuration checks feasibility unconditionally
-
-    def braking(self, room_rad: np.ndarray, out: np.ndarray) -> np.ndarray:
-        """:func:`braking_speed` of (2, 7) rooms (rad, >= 0) into ``out`` (rad/s); may alias room_rad."""
-        n, t = self._n, self._t
-        np.multiply(room_rad, self._k8, out=n)  # 8 R / dv
-        n += 1.0
-        np.sqrt(n, out=n)
-        n *= 0.5
-        n -= 0.5
-        np.floor(n, out=n)  # n = floor((sqrt(1 + 8 R / dv) - 1) / 2)
-        np.add(n, 1.0, out=t)
-        t *= self.dt
-        np.divide(room_rad, t, out=out)  # R / (n + 1)
-        n *= self._hdv
-        out += n
-        return out
+        # the same constants per joint as float lists, for the scalar per-cycle path (:meth:`limit`)
+        self._consts = (self._q_max.tolist(), self._q_min.tolist(), self._dv[0].tolist(), self._vmax[0].tolist(),
+                        self._room_free[0].tolist(), self._k8[0].tolist(), self._hdv[0].tolist())
 
     def __call__(self, dq_des: np.ndarray, q: np.ndarray, dq_prev: np.ndarray, out: np.ndarray) -> np.ndarray:
         """Write the limited velocity (7,) into ``out`` (must not alias ``dq_prev``); return ``limited``
         (7,) bool (a new array)."""
-        room, cap, lo = self._room, self._cap, self._lo
-        np.subtract(self._q_max, q, out=room[0])
-        np.subtract(q, self._q_min, out=room[1])
-        np.maximum(room, 0.0, out=room)  # >= 0 already by the invariant; kept so sqrt never sees < 0
-        np.add(dq_prev, self._dv[0], out=cap[0])  # speed toward q_max after max acceleration
-        np.subtract(self._dv[1], dq_prev, out=cap[1])  # ... toward q_min
-        np.minimum(cap, self._vmax, out=cap)
-        np.less(room, self._room_free, out=self._near)
-        braking = bool(np.count_nonzero(self._near))
-        if braking:
-            np.minimum(cap, self.braking(room, out=room), out=cap)
-        np.negative(cap[1], out=lo)
-        np.maximum(dq_des, lo, out=out)
-        np.minimum(out, cap[0], out=out)
+        dq, limited = self.limit(np.asarray(dq_des, dtype=np.float64).tolist(),
+                                 np.asarray(q, dtype=np.float64).tolist(),
+                                 np.asarray(dq_prev, dtype=np.float64).tolist())
+        out[:] = dq
+        return np.array(limited, dtype=bool)
+
+    def limit(self, dq_des: list[float], q: list[float], dq_prev: list[float]) -> tuple[list[float], list[bool]]:
+        """The limiter on plain float lists (7,) (the generator's per-cycle path): returns (the limited
+        velocity (7,) rad/s, ``limited`` (7,)). Scalar float arithmetic in the order of the array
+        formulation (IEEE double either way, so the same bits; ``a if a < b else b`` is numpy's
+        ``minimum(a, b)`` for non-NaN values, ties included), a fraction of the cost of ~40 numpy calls
+        on 7-vectors. The braking bound is evaluated only for a room nearer than the braking distance
+        from dq_max: farther, it is above dq_max >= the cap and cannot change it."""
+        dt, tol = self.dt, -_INFEASIBLE_TOL
+        out: list[float] = []
+        limited: list[bool] = []
+        braking = False
+        bad: list[bool] = []
+        for d, qj, dpj, qmx, qmn, dvj, vmj, fr, k8, hdv in zip(dq_des, q, dq_prev, *self._consts, strict=True):
+            c0 = dpj + dvj  # speed toward q_max after max acceleration
+            c0 = c0 if c0 < vmj else vmj
+            c1 = dvj - dpj  # ... toward q_min
+            c1 = c1 if c1 < vmj else vmj
+            r0 = qmx - qj
+            r0 = r0 if r0 > 0.0 else 0.0  # >= 0 by the invariant; kept so sqrt never sees < 0
+            r1 = qj - qmn
+            r1 = r1 if r1 > 0.0 else 0.0
+            if r0 < fr:
+                braking = True
+                n = math.floor(math.sqrt(r0 * k8 + 1.0) * 0.5 - 0.5)  # floor((sqrt(1 + 8 R / dv) - 1) / 2)
+                b = r0 / ((n + 1.0) * dt) + n * hdv
+                c0 = c0 if c0 < b else b
+            if r1 < fr:
+                braking = True
+                n = math.floor(math.sqrt(r1 * k8 + 1.0) * 0.5 - 0.5)
+                b = r1 / ((n + 1.0) * dt) + n * hdv
+                c1 = c1 if c1 < b else b
+            lo = -c1
+            v = d if d > lo else lo
+            v = v if v < c0 else c0
+            out.append(v)
+            limited.append(v != d)
+            bad.append(c0 + c1 < tol)  # hi - lo
         # Empty interval (hi < lo)? Without the braking bound it cannot be, as long as |dq_prev| <= dq_max,
         # which only a new dq_max (first call) can break. Rounding at the braking boundary gives
         # hi = lo - O(1e-16): then out = hi is right; only a real conflict takes the fallback.
         if braking or self._first:
             self._first = False
-            np.add(cap[0], cap[1], out=self._gap)  # hi - lo
-            np.less(self._gap, -_INFEASIBLE_TOL, out=self._bad)
-            if np.count_nonzero(self._bad):
-                self._fallback(q, dq_prev, out, self._bad)
-        return out != dq_des
+            if any(bad):
+                arr = np.array(out)
+                self._fallback(np.array(q), np.array(dq_prev), arr, np.array(bad))
+                out = arr.tolist()
+                limited = [o != d for o, d in zip(out, dq_des, strict=True)]
+        return out, limited
 
     def _fallback(self, q: np.ndarray, dq_prev: np.ndarray, out: np.ndarray, bad: np.ndarray) -> None:
         dv = self._dv[0]
