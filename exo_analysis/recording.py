@@ -13,6 +13,7 @@ from exo_ul8.errors import DecodeError, RecordingError
 from exo_ul8.messages import message_type_for_key
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
+_UNSEEN: object = object()
 
 
 def check_mcap_file(path: str | Path) -> int:
@@ -57,8 +58,11 @@ def iter_raw(path: str | Path, topics: list[str] | None = None) -> Iterator[tupl
 
 def iter_decoded(path: str | Path, topics: list[str] | None = None, counters: dict | None = None):
     """(topic, message, log_time_ns) of every decodable contract message; bad ones are counted."""
+    types: dict[str, type | None] = {}  # message_type_for_key per topic, looked up once
     for topic, data, log_time, _pub in iter_raw(path, topics):
-        cls = message_type_for_key(topic)
+        cls = types.get(topic, _UNSEEN)
+        if cls is _UNSEEN:
+            cls = types[topic] = message_type_for_key(topic)
         if cls is None:
             continue
         try:

@@ -9,19 +9,30 @@ from outside (arming, e-stops, scheme switches) are taken from the recording its
 reference's ``mode`` and ``scheme`` and the recorded torque's ``scheme`` at each seq. With
 ``--scheme`` (or a recording without references) the whole file runs one scheme, armed at the
 first sample (q_ref starts at the first sample's q).
+
+Both arms' pipelines are independent, so with ``--jobs 2`` (the default where a recording holds both
+arms, the machine has more than one core and ``fork`` exists) each arm runs in its own process,
+forked after the imports and the schedule: a worker reads its arm's samples and returns the encoded
+torques and references; the parent walks the recording in its log-time order and writes the same
+records in the same order as ``--jobs 1`` (the output file is byte-identical; tested). A sample whose
+``arm`` field is not its topic's arm (which ``--jobs 1`` would feed to the other arm's pipeline) makes
+the parallel pass give way to a ``--jobs 1`` pass.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
+import multiprocessing
+import os
 import sys
 from collections import Counter
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import msgpack
-from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from exo_analysis.recording import iter_decoded, iter_raw, topics_of
 from exo_ul8 import ARMS, keys
@@ -119,49 +130,205 @@ def _schedule(in_path: str | Path, counts: dict[str, int]) -> dict[str, dict[int
 
 
 _WRITE_BATCH = 1024
+#: results per message from a worker process
+_RESULT_BATCH = 512
+#: (torque payload, torque t_ns, reference payload or None, reference t_ns) of one sample; None: the
+#: sample was refused by the decoder (skipped, as iter_decoded skips it)
+_Result = tuple[bytes, int, bytes | None, int] | None
+_END: Any = object()
+
+
+class _ArmMismatch(Exception):
+    """A sample's ``arm`` field is not its topic's arm: the parallel pass gives way to the serial one."""
+
+
+def _progress(n_sensors: int, enabled: bool) -> Any:
+    """A rich progress bar on stderr when it is a terminal and the file is long (rich imported only then)."""
+    if not (enabled and n_sensors >= 20000 and sys.stderr.isatty()):
+        return None
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    return Progress(TextColumn("replay"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                    TimeRemainingColumn(), console=Console(stderr=True))
+
+
+def _step_one(a: ArmReplay, s: SensorSample) -> tuple[bytes, int, bytes | None, int]:
+    torque, ref = a.step(s)
+    if ref is None:
+        return torque.encode(), torque.t_ns, None, 0
+    return torque.encode(), torque.t_ns, ref.encode(), ref.t_ns
+
+
+def _arm_worker(conn: Any, in_path: str, arm: str, make: Callable[[], ArmReplay]) -> None:
+    """A forked worker: the pipeline of ``arm`` over its topic's samples, results in batches on ``conn``;
+    ("error", exception) on failure, ("mismatch", detail) for a sample of another arm, ("done", None)."""
+    try:
+        a = make()
+        batch: list[_Result] = []
+        for _topic, data, _log_time, _pub in iter_raw(in_path, [keys.sensors(arm)]):
+            try:
+                s = SensorSample.decode(data)
+            except DecodeError:
+                batch.append(None)
+            else:
+                if s.arm != arm:
+                    conn.send(("mismatch", f"a sample on {keys.sensors(arm)} says arm {s.arm!r}"))
+                    return
+                batch.append(_step_one(a, s))
+            if len(batch) >= _RESULT_BATCH:
+                conn.send(("results", batch))
+                batch = []
+        conn.send(("results", batch))
+        conn.send(("done", None))
+    except BaseException as e:  # everything goes back to the parent, which raises it
+        try:
+            conn.send(("error", e))
+        except Exception:
+            conn.send(("error", RuntimeError(f"{type(e).__name__}: {e}")))
+    finally:
+        conn.close()
+
+
+def _results(conn: Any, arm: str) -> Iterator[_Result]:
+    """The results of one worker, in its topic's order."""
+    while True:
+        try:
+            kind, value = conn.recv()
+        except EOFError:
+            raise ExoError(f"exo replay: the {arm} arm's worker process ended without its results") from None
+        if kind == "results":
+            yield from value
+        elif kind == "done":
+            return
+        elif kind == "mismatch":
+            raise _ArmMismatch(value)
+        else:
+            raise value
+
+
+def _jobs(jobs: int | None, arms_present: list[str]) -> int:
+    if jobs is None:
+        fork = "fork" in multiprocessing.get_all_start_methods()
+        jobs = 2 if fork and (os.cpu_count() or 1) > 1 else 1
+    return 2 if jobs >= 2 and len(arms_present) == 2 else 1
 
 
 def replay(in_path: str | Path, config_path: str | Path | None, out_path: str | Path, scheme: str | None = None,
-           progress: bool = True) -> dict[str, int]:
-    """Replay ``in_path`` into ``out_path``; returns counts per written key."""
+           progress: bool = True, jobs: int | None = None) -> dict[str, int]:
+    """Replay ``in_path`` into ``out_path``; returns counts per written key. ``jobs``: 1 = in this process,
+    2 = one forked process per arm (the same output bytes), None = 2 where it can help (module docstring)."""
     dep = load_config(config_path)
     counts = topics_of(in_path)
     n_sensors = sum(counts.get(keys.sensors(a), 0) for a in ARMS)
     if n_sensors == 0:
         raise RecordingError(f"{str(in_path)!r} holds no sensor samples (no exo/right/sensors or exo/left/sensors)")
     schedule: dict[str, dict[int, list]] = {a: {} for a in ARMS} if scheme is not None else _schedule(in_path, counts)
+    present = [a for a in ARMS if keys.sensors(a) in counts]
+
+    def make(arm: str) -> ArmReplay:
+        sch = {k: tuple(v) for k, v in schedule[arm].items()} or None
+        return ArmReplay(arm, dep.arm(arm), scheme, sch)
+
+    if _jobs(jobs, present) == 2:
+        try:
+            return _replay_parallel(in_path, out_path, present, make, n_sensors, progress)
+        except _ArmMismatch as e:
+            log.warning("replay: %s: running both arms in one process", e)
+    return _replay_serial(in_path, out_path, present, make, n_sensors, progress)
+
+
+class _Out:
+    """The output file and the per-key counts; records go out in batches, in the order they are added."""
+
+    def __init__(self, out_path: str | Path):
+        self.writer = TrialWriter(str(out_path))
+        self.written: Counter = Counter()
+        self.pending: list[tuple[str, bytes, int, int]] = []
+        self.torque_key, self.reference_key = {a: keys.torque(a) for a in ARMS}, {a: keys.reference(a) for a in ARMS}
+
+    def add(self, arm: str, log_time: int, tq: bytes, tq_t: int, ref: bytes | None, ref_t: int) -> None:
+        pending = self.pending
+        pending.append((self.torque_key[arm], tq, log_time, tq_t))
+        self.written[self.torque_key[arm]] += 1
+        if ref is not None:
+            pending.append((self.reference_key[arm], ref, log_time, ref_t))
+            self.written[self.reference_key[arm]] += 1
+        if len(pending) >= _WRITE_BATCH:
+            self.writer.write_records(pending)  # the same records write_sample would write, in one lock
+            pending.clear()
+
+    def finish(self) -> None:
+        self.writer.write_records(self.pending)
+        self.pending.clear()
+
+
+def _replay_serial(in_path: str | Path, out_path: str | Path, present: list[str], make: Callable[[str], ArmReplay],
+                   n_sensors: int, progress: bool) -> dict[str, int]:
     arms: dict[str, ArmReplay] = {}
-    written: Counter = Counter()
-    writer = TrialWriter(str(out_path))
-    console = Console(stderr=True)
-    pending: list[tuple[str, bytes, int, int]] = []
-    torque_key, reference_key = {a: keys.torque(a) for a in ARMS}, {a: keys.reference(a) for a in ARMS}
+    out = _Out(out_path)
+    bar = _progress(n_sensors, progress)
     try:
-        with Progress(TextColumn("replay"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                      TimeRemainingColumn(), console=console, disable=not progress or n_sensors < 20000) as bar:
-            task = bar.add_task("replay", total=n_sensors)
-            topics = [keys.sensors(a) for a in ARMS if keys.sensors(a) in counts]
-            for i, (_topic, s, log_time) in enumerate(iter_decoded(in_path, topics)):
+        with bar if bar is not None else contextlib.nullcontext():
+            task = bar.add_task("replay", total=n_sensors) if bar is not None else None
+            for i, (_topic, s, log_time) in enumerate(iter_decoded(in_path, [keys.sensors(a) for a in present])):
                 a = arms.get(s.arm)
                 if a is None:
-                    sch = {k: tuple(v) for k, v in schedule[s.arm].items()} or None
-                    a = arms[s.arm] = ArmReplay(s.arm, dep.arm(s.arm), scheme, sch)
-                torque, ref = a.step(s)
-                pending.append((torque_key[s.arm], torque.encode(), log_time, torque.t_ns))
-                written[torque_key[s.arm]] += 1
-                if ref is not None:
-                    pending.append((reference_key[s.arm], ref.encode(), log_time, ref.t_ns))
-                    written[reference_key[s.arm]] += 1
-                if len(pending) >= _WRITE_BATCH:
-                    writer.write_records(pending)  # the same records write_sample would write, in one lock
-                    pending.clear()
-                if i % 2000 == 0:
+                    a = arms[s.arm] = make(s.arm)
+                out.add(s.arm, log_time, *_step_one(a, s))
+                if bar is not None and i % 2000 == 0:
                     bar.update(task, completed=i)
-            writer.write_records(pending)
-            bar.update(task, completed=n_sensors)
+            out.finish()
+            if bar is not None:
+                bar.update(task, completed=n_sensors)
     finally:
-        writer.close()
-    return dict(written)
+        out.writer.close()
+    return dict(out.written)
+
+
+def _replay_parallel(in_path: str | Path, out_path: str | Path, present: list[str],
+                     make: Callable[[str], ArmReplay], n_sensors: int, progress: bool) -> dict[str, int]:
+    ctx = multiprocessing.get_context("fork")
+    procs, streams, conns = [], {}, []
+    for arm in present:
+        recv, send = ctx.Pipe(duplex=False)
+        p = ctx.Process(target=_arm_worker, args=(send, str(in_path), arm, lambda arm=arm: make(arm)),
+                        name=f"replay-{arm}", daemon=True)
+        p.start()
+        send.close()
+        procs.append(p)
+        conns.append(recv)
+        streams[keys.sensors(arm)] = (arm, _results(recv, arm))
+    out = _Out(out_path)
+    bar = _progress(n_sensors, progress)
+    try:
+        with bar if bar is not None else contextlib.nullcontext():
+            task = bar.add_task("replay", total=n_sensors) if bar is not None else None
+            for i, (topic, _data, log_time, _pub) in enumerate(iter_raw(in_path, list(streams))):
+                arm, results = streams[topic]
+                r = next(results, _END)
+                if r is _END:
+                    raise ExoError(f"exo replay: the {arm} arm's worker returned fewer results than samples")
+                if r is not None:  # None: refused by the decoder and skipped, as iter_decoded skips it
+                    out.add(arm, log_time, *r)
+                if bar is not None and i % 2000 == 0:
+                    bar.update(task, completed=i)
+            out.finish()
+            for arm, results in streams.values():
+                if next(results, _END) is not _END:
+                    raise ExoError(f"exo replay: the {arm} arm's worker returned more results than samples")
+            if bar is not None:
+                bar.update(task, completed=n_sensors)
+    finally:
+        out.writer.close()
+        for conn in conns:
+            conn.close()
+        for p in procs:
+            p.join(timeout=5.0)
+            if p.is_alive():
+                p.terminate()
+                p.join()
+    return dict(out.written)
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
@@ -170,11 +337,14 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, metavar="OUT.mcap")
     p.add_argument("--scheme", choices=("A", "B"), default=None,
                    help="run one scheme for the whole file instead of the recorded schedule")
+    p.add_argument("--jobs", type=int, choices=(1, 2), default=None,
+                   help="1: both arms in this process; 2: one process per arm (the same output bytes); "
+                        "default 2 where the recording holds both arms and the machine has 2+ cores")
 
 
 def run(args: argparse.Namespace) -> int:
     try:
-        written = replay(args.input, args.config, args.out, args.scheme)
+        written = replay(args.input, args.config, args.out, args.scheme, jobs=args.jobs)
     except ExoError as e:
         print(f"exo replay: {e}", file=sys.stderr)
         return 2

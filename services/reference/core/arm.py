@@ -325,7 +325,7 @@ class ArmReference:
                 elif not mirror:
                     self.set_state(self.arm, "ok", "armed", "")
         if self.core.state != "hold":
-            facts = CycleFacts(armed=True, tracking_error_rad=float(np.abs(self.core.q_ref - s.q).max()),
+            facts = CycleFacts(armed=True, tracking_error_rad=self.core.tracking_error(s.q),
                                max_tracking_error_rad=self.cfg["safety.max_tracking_error"],
                                follower_hold=fol.check(s.q) if mirror else None)
             for code, detail in hold_reasons(facts):

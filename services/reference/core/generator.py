@@ -149,6 +149,18 @@ class ReferenceGenerator:
         """The last commanded velocity (rad/s), a copy (0 in hold)."""
         return np.array(self._dq)
 
+    def tracking_error(self, q_measured: np.ndarray) -> float:
+        """max_j |q_ref[j] - q_measured[j]| (rad), NaN if any difference is NaN (as ``np.abs(q_ref - q).max()``,
+        which it replaces: the same value, without three numpy calls)."""
+        err = 0.0
+        for a, b in zip(self._q, np.asarray(q_measured, dtype=np.float64).tolist(), strict=True):
+            e = abs(a - b)
+            if e != e:
+                return e
+            if e > err:
+                err = e
+        return err
+
     # -- transitions
     def _clip_pose(self, q_measured: Any) -> tuple[np.ndarray, np.ndarray] | None:
         q = np.array(q_measured, dtype=np.float64)
