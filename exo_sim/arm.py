@@ -86,9 +86,10 @@ GIVE_UP_S = 2.0
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """3-vector cross product (np.cross costs ~15 us per call, this ~1 us)."""
-    a0, a1, a2 = a
-    b0, b1, b2 = b
+    """3-vector cross product (np.cross costs ~15 us per call, this ~1 us: Python floats, the same
+    IEEE products and differences as on numpy scalars, at a third of their cost)."""
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
     return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
@@ -120,6 +121,7 @@ class SimArm:
         self._e_ids = [self.exo.frame_ids[SENSOR_FRAMES[s]] for s in SENSORS]
         self._h_ids = [self.person.frame_ids[SENSOR_FRAMES[s]] for s in SENSORS]
         self._cuff = [(c["k0"], 1.0 / c["d0"] ** 2, c["c"], c["kr"], c["cr"]) for c in (CUFFS[s] for s in SENSORS)]
+        self._ddq_lo, self._dq_lo = -self.ddq_max, -self.dq_max
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -200,22 +202,37 @@ class SimArm:
         self.muscles.advance(self.dt_s)
         t0_s = self.t_s
         h, w = self.h_s, self.w_servo
+        w2, w2x = w * w, 2.0 * w
         q_d0, dq_d = self.intent.q_d - self.intent.dq_d * self.dt_s, self.intent.dq_d
+        q, dq = self.q, self.dq
         for k in range(self.n_sub):
             tk = k * h
-            # exoskeleton drives (non-backdrivable position servos)
+            # exoskeleton drives (non-backdrivable position servos), in place on q and dq:
+            # ddq = w^2 (q_ref + dq_ref tk - q) + 2 w (dq_ref - dq), saturated; then dq, q (semi-implicit)
             if hold:
-                self.dq[:] = 0.0
+                dq[:] = 0.0
             else:
-                acc = w * w * (q_ref + dq_ref * tk - self.q) + 2.0 * w * (dq_ref - self.dq)
-                np.clip(acc, -self.ddq_max, self.ddq_max, out=acc)
-                self.dq += h * acc
-                np.clip(self.dq, -self.dq_max, self.dq_max, out=self.dq)
-                self.q += h * self.dq
-                lo, hi = self.q < self.q_min, self.q > self.q_max
-                if lo.any() or hi.any():
-                    self.q = np.clip(self.q, self.q_min, self.q_max)
-                    self.dq[lo | hi] = 0.0
+                acc = dq_ref * tk
+                acc += q_ref
+                acc -= q
+                acc *= w2
+                vel = dq_ref - dq
+                vel *= w2x
+                acc += vel
+                np.maximum(acc, self._ddq_lo, out=acc)
+                np.minimum(acc, self.ddq_max, out=acc)
+                acc *= h
+                dq += acc
+                np.maximum(dq, self._dq_lo, out=dq)
+                np.minimum(dq, self.dq_max, out=dq)
+                np.multiply(dq, h, out=vel)
+                q += vel
+                bad = q < self.q_min
+                bad |= q > self.q_max
+                if np.count_nonzero(bad):  # hard stops
+                    np.maximum(q, self.q_min, out=q)
+                    np.minimum(q, self.q_max, out=q)
+                    dq[bad] = 0.0
             # person (semi-implicit Euler on the forces of the current state)
             qd_t = q_d0 + dq_d * (tk + h)
             self.muscle_torque = self.muscles.torque(self._g_h, self.human_q, self.human_dq, qd_t, dq_d, t0_s + tk)
@@ -274,19 +291,23 @@ class SimArm:
         self._tau_cuff_h = tau_h
 
     def _measure(self, noise: bool) -> None:
-        wrench, flags = {}, {}
-        sq = math.sqrt(self.dt_s)
-        for s in SENSORS:
-            if noise:
-                self.bias[s] = self.bias[s] + BIAS_WALK * sq * self._rng.standard_normal(6)
-                meas = self.cuff_wrench[s] + self.bias[s] + self.noise_std * self._rng.standard_normal(6)
-            else:
-                meas = self.cuff_wrench[s].copy()
-            sat = np.abs(meas) > SENSOR_RANGE
-            flags[s] = FLAG_SATURATED if sat.any() else 0
-            wrench[s] = np.clip(meas, -SENSOR_RANGE, SENSOR_RANGE)
-        self._sample = {"t_ns": self.t_ns, "q": self.q.copy(), "dq": self.dq.copy(), "wrench": wrench,
-                        "flags": flags}
+        """The sensors' reading of the cuff wrenches: + bias random walk + white noise (one draw of
+        3 x (6 bias + 6 noise) normals: the same stream, in the same order, as one draw per vector),
+        clipped to the calibrated range (``FLAG_SATURATED`` beyond it)."""
+        w = np.array([self.cuff_wrench[s] for s in SENSORS])  # (3, 6)
+        if noise:
+            z = self._rng.standard_normal(6 * 2 * len(SENSORS)).reshape(len(SENSORS), 2, 6)
+            bias = np.array([self.bias[s] for s in SENSORS])
+            bias += (BIAS_WALK * math.sqrt(self.dt_s)) * z[:, 0]
+            self.bias = {s: bias[i] for i, s in enumerate(SENSORS)}
+            w += bias
+            w += self.noise_std * z[:, 1]
+        sat = np.abs(w) > SENSOR_RANGE
+        np.maximum(w, -SENSOR_RANGE, out=w)
+        np.minimum(w, SENSOR_RANGE, out=w)
+        self._sample = {"t_ns": self.t_ns, "q": self.q.copy(), "dq": self.dq.copy(),
+                        "wrench": {s: w[i] for i, s in enumerate(SENSORS)},
+                        "flags": {s: FLAG_SATURATED if sat[i].any() else 0 for i, s in enumerate(SENSORS)}}
 
     # ------------------------------------------------------------------ outputs
     def sample(self, seq: int = 0) -> SensorSample:

@@ -287,3 +287,28 @@ def test_a_person_held_for_long_gives_up_and_relaxes():
     assert max(later[-20:]) < 0.25 * max(pushing[-20:])  # and relaxed
     sim.step(sim.q, Z7, False)  # a cycle out of hold starts the count again
     assert sim.held_s == 0.0
+
+
+def test_physics_step_is_within_its_accuracy_bound_of_a_finer_integration():
+    """The default physics step (h = H_MAX_S = 2 ms at 100 Hz) against h = 0.625 ms (16 substeps): the
+    person reaching while the drives follow a smooth reference, 0.8 s. Measured: 0.04 mm / 0.09 N at
+    2 ms; 3.33 ms gives 0.08 mm / 0.18 N and 5 ms 0.53 mm / 15.6 N (near its stability limit: S2's full
+    protocol diverges at 5 ms), so the bound fails for any coarser step."""
+    assert H_MAX_S == 2e-3
+
+    def run(substeps: int) -> tuple[np.ndarray, np.ndarray]:
+        sim = SimArm("right", CFG["right"].with_changes({"sim.substeps": substeps}), subject="S2", seed=3)
+        sim.set_cue(target_positions("right")[4], 0.6, 0)
+        q_ref, tips, forces = start_posture("right").copy(), [], []
+        for k in range(80):
+            dq_ref = 0.05 * np.sin(np.arange(7) + 0.1 * k)
+            sim.step(q_ref, dq_ref, False)
+            q_ref = q_ref + sim.dt_s * dq_ref
+            tips.append(sim.human_tip_position())
+            forces.append(np.concatenate([sim.cuff_wrench[s][:3] for s in SENSORS]))
+        return np.array(tips), np.array(forces)
+
+    tip, force = run(1)
+    tip_fine, force_fine = run(16)
+    assert np.abs(tip - tip_fine).max() < 0.06e-3  # m
+    assert np.abs(force - force_fine).max() < 0.15  # N
