@@ -1,6 +1,7 @@
 """Benchmark: time per control step of the estimator (schemes A and B) and of the reference core.
 
     .venv/bin/python bench/estimator.py [--steps N] [--batch B] [--out bench/results/estimator.json]
+                                        [--baseline-tree DIR]
 
 Per arm (right, left) it times one full estimator step, ``Estimator.step(SensorSample)``: the model's
 ``sensor_jacobians`` at the sample's pose, the three contributions J_s^T F_s, both schemes (the
@@ -10,6 +11,9 @@ measured in the same run, a plain filterpy ``KalmanFilter.predict() + update()``
 (7 states, 15 measurements). Each figure is the median over batches of ``--batch`` steps of the
 per-step CPU time of the benchmark thread (``time.thread_time_ns``: on a shared machine, waiting for a
 core is not counted). Prints a table (µs/step, ratio to the filterpy baseline) and writes JSON.
+With ``--baseline-tree DIR`` (another checkout with its own ``.venv``, e.g. main) that tree's
+``bench/estimator.py`` runs in the same session, before and after this one (its rows: the mean of
+the two medians), and every row of this tree gets ``ratio_to_baseline_tree`` against the same row there.
 This is a script, not a test: nothing here asserts a time.
 """
 
@@ -95,11 +99,27 @@ def blas_info() -> dict:
     return info
 
 
+def _run_baseline(tree: str, steps: int, batch: int) -> list[dict]:
+    """The rows of ``tree``'s own bench/estimator.py, run now with its own venv."""
+    import subprocess
+    import tempfile
+
+    base = Path(tree).resolve()
+    with tempfile.TemporaryDirectory() as d:
+        out = Path(d) / "baseline.json"
+        subprocess.run([str(base / ".venv" / "bin" / "python"), str(base / "bench" / "estimator.py"), "--steps",
+                        str(steps), "--batch", str(batch), "--out", str(out)], check=True, cwd=base,
+                       stdout=subprocess.DEVNULL)
+        return json.loads(out.read_text())["results"]
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--steps", type=int, default=20_000, help="timed steps per case (default 20000)")
     p.add_argument("--batch", type=int, default=1000, help="steps per batch; the median is over batches")
     p.add_argument("--out", default=str(ROOT / "bench" / "results" / "estimator.json"))
+    p.add_argument("--baseline-tree", default=None, metavar="DIR",
+                   help="also run DIR's bench/estimator.py (DIR/.venv) before and after, same session")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     steps, batch = max(1, args.steps), max(1, args.batch)
@@ -118,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {pool.get('internal_api')} {pool.get('version')} threads={pool.get('num_threads')} "
                   f"core={pool.get('architecture')}")
 
+    baseline_runs = [_run_baseline(args.baseline_tree, steps, batch)] if args.baseline_tree else []
     rng = np.random.default_rng(0)
     dep = load_config(None)
     results: list[dict] = []
@@ -200,16 +221,31 @@ def main(argv: list[str] | None = None) -> int:
 
     for r in results:
         r["ratio_to_filterpy"] = r["median_us"] / base_us
+    baseline_rows: dict[tuple, list[float]] = {}
+    if args.baseline_tree:
+        baseline_runs.append(_run_baseline(args.baseline_tree, steps, batch))
+        for run in baseline_runs:
+            for b in run:
+                baseline_rows.setdefault((b["case"], b["arm"], b["scheme"]), []).append(b["median_us"])
+        for r in results:
+            vals = baseline_rows.get((r["case"], r["arm"], r["scheme"]))
+            if vals:
+                r["baseline_tree_us"] = sum(vals) / len(vals)
+                r["ratio_to_baseline_tree"] = r["median_us"] / r["baseline_tree_us"]
 
     print()
-    print(f"{'case':<54} {'arm':<6} {'sch':<4} {'median µs':>10} {'p90 µs':>8} {'min µs':>8} {'/filterpy':>10}")
-    print("-" * 104)
+    print(f"{'case':<54} {'arm':<6} {'sch':<4} {'median µs':>10} {'p90 µs':>8} {'min µs':>8} {'/filterpy':>10}"
+          f"{' baseline µs  /baseline' if args.baseline_tree else ''}")
+    print("-" * (104 + (24 if args.baseline_tree else 0)))
     for r in results:
         flag = ""
         if r["case"].startswith("estimator step"):
             flag = "  ok" if r["median_us"] <= GOAL_US else f"  > goal {GOAL_US:g}"
+        extra = ""
+        if "baseline_tree_us" in r:
+            extra = f" {r['baseline_tree_us']:>11.2f} {r['ratio_to_baseline_tree']:>10.2f}"
         print(f"{r['case']:<54} {r['arm']:<6} {r['scheme']:<4} {r['median_us']:>10.2f} {r['p90_us']:>8.2f} "
-              f"{r['min_us']:>8.2f} {r['ratio_to_filterpy']:>10.2f}{flag}")
+              f"{r['min_us']:>8.2f} {r['ratio_to_filterpy']:>10.2f}{extra}{flag}")
     kal_rows = [r for r in results if "schedule_steps" in r]
     for r in kal_rows:
         print(f"Kalman gain schedule ({r['arm']}): {r['schedule_steps']} steps precomputed in "
@@ -226,6 +262,8 @@ def main(argv: list[str] | None = None) -> int:
                  "platform": platform.platform(), "cpus": os.cpu_count(), "blas": blas,
                  "loop_rate_hz": cfg0["loop.rate_hz"]},
         "results": results,
+        "baseline_tree": args.baseline_tree,
+        "baseline_runs": baseline_runs,
     }
     out.write_text(json.dumps(doc, indent=2, default=str))
     print(f"\nwrote {out}")

@@ -2,9 +2,13 @@
 included, as users run it (a fresh process), against reading and decoding the same file alone and
 against the bare interpreter start-up, measured in the same run.
 
-    python bench/replay.py [--samples 30000] [--repeat 3] [--file EXISTING.mcap]
+    python bench/replay.py [--samples 30000] [--repeat 3] [--file EXISTING.mcap] [--baseline-tree DIR]
 
-Wall time and CPU time (user + system of the child) are both reported: on a shared machine the CPU
+Cases, interleaved in every repeat: the bare interpreter, read + decode alone, ``exo replay`` as users
+run it (``--jobs`` default: one process per arm on 2+ cores), ``--jobs 1`` (both arms in one process)
+and, with ``--baseline-tree DIR`` (another checkout with its own ``.venv``, e.g. main), that tree's
+``exo replay`` of the same file; the outputs of every case are compared byte for byte. Wall time and
+CPU time (user + system of the child and its workers) are both reported: on a shared machine the CPU
 time is the steadier figure. Goal: >= 20,000 samples/s for 30,000 samples, start-up included.
 """
 
@@ -22,17 +26,17 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import print_table, save  # noqa: E402
+from bench.common import RESULTS, print_table, save_to  # noqa: E402
 
 READ_ONLY = ("import sys; from exo_analysis.recording import iter_decoded; from exo_ul8 import keys; "
              "print(sum(1 for _ in iter_decoded(sys.argv[1], [keys.sensors('right'), keys.sensors('left')])))")
 
 
-def timed(argv: list[str]) -> tuple[float, float]:
-    """(wall s, child CPU s) of one subprocess run."""
+def timed(argv: list[str], cwd: Path = ROOT) -> tuple[float, float]:
+    """(wall s, child CPU s) of one subprocess run (its own children, the replay workers, included)."""
     before = os.times()
     t = time.perf_counter()
-    subprocess.run(argv, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
+    subprocess.run(argv, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=cwd)
     wall = time.perf_counter() - t
     after = os.times()
     return wall, (after.children_user - before.children_user) + (after.children_system - before.children_system)
@@ -43,6 +47,9 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=30_000, help="sensor samples in the example (both arms)")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--file", default=None, help="replay this recording instead of a generated example")
+    ap.add_argument("--baseline-tree", default=None, metavar="DIR",
+                    help="also time DIR/.venv/bin/python -m exo_runtime.cli replay (run in DIR), same file, same run")
+    ap.add_argument("--out", default=str(RESULTS / "replay.json"))
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
         if args.file:
@@ -55,26 +62,47 @@ def main() -> None:
             make_example_recording(src, args.samples / 2 / 100.0)
         n = int(subprocess.run([sys.executable, "-c", READ_ONLY, str(src)], check=True, capture_output=True,
                                text=True, cwd=ROOT).stdout)
-        cases = {
-            "python start-up (baseline)": [sys.executable, "-c", "pass"],
-            "read + decode only (baseline)": [sys.executable, "-c", READ_ONLY, str(src)],
-            "exo replay (recorded schedule)": [sys.executable, "-m", "exo_runtime.cli", "replay", str(src),
-                                               "--out", str(Path(d) / "out.mcap")],
+        outs = {"exo replay (recorded schedule)": Path(d) / "out.mcap",
+                "exo replay --jobs 1": Path(d) / "out_jobs1.mcap"}
+        cases: dict[str, tuple[list[str], Path]] = {
+            "python start-up (baseline)": ([sys.executable, "-c", "pass"], ROOT),
+            "read + decode only (baseline)": ([sys.executable, "-c", READ_ONLY, str(src)], ROOT),
+            "exo replay (recorded schedule)": ([sys.executable, "-m", "exo_runtime.cli", "replay", str(src),
+                                                "--out", str(outs["exo replay (recorded schedule)"])], ROOT),
+            "exo replay --jobs 1": ([sys.executable, "-m", "exo_runtime.cli", "replay", str(src), "--out",
+                                     str(outs["exo replay --jobs 1"]), "--jobs", "1"], ROOT),
         }
+        if args.baseline_tree:
+            base = Path(args.baseline_tree).resolve()
+            key = "exo replay (baseline tree)"
+            outs[key] = Path(d) / "out_base.mcap"
+            cases[key] = ([str(base / ".venv" / "bin" / "python"), "-m", "exo_runtime.cli", "replay", str(src),
+                           "--out", str(outs[key])], base)
         runs: dict[str, list[tuple[float, float]]] = {k: [] for k in cases}
         for _ in range(max(1, args.repeat)):
-            for k, argv in cases.items():
-                runs[k].append(timed(argv))
+            for k, (argv, cwd) in cases.items():
+                runs[k].append(timed(argv, cwd))
+        data = {k: p.read_bytes() for k, p in outs.items()}
+        first = data["exo replay (recorded schedule)"]
+        identical = {k: v == first for k, v in data.items()}
     rows = []
     for k, rs in runs.items():
         wall, cpu = statistics.median(r[0] for r in rs), statistics.median(r[1] for r in rs)
         row = {"case": k, "samples": n, "wall_s": wall, "cpu_s": cpu}
         if "start-up" not in k:
             row.update(samples_per_s=n / wall, samples_per_cpu_s=n / cpu)
+        if k in identical:
+            row["output_identical"] = identical[k]
         rows.append(row)
+    ref = next(r for r in rows if r["case"] == "exo replay (recorded schedule)")
+    for r in rows:
+        if "samples_per_s" in r:
+            r["wall_ratio_to_exo_replay"] = r["wall_s"] / ref["wall_s"]
     print_table(f"replay of {n} sensor samples, start-up included (medians of {args.repeat} runs)", rows,
-                ["case", "samples", "wall_s", "cpu_s", "samples_per_s", "samples_per_cpu_s"])
-    save("replay", {"rows": rows, "runs": runs, "goal_samples_per_s": 20_000})
+                ["case", "samples", "wall_s", "cpu_s", "samples_per_s", "samples_per_cpu_s",
+                 "wall_ratio_to_exo_replay", "output_identical"])
+    save_to("replay", {"rows": rows, "runs": runs, "goal_samples_per_s": 20_000,
+                       "baseline_tree": args.baseline_tree}, args.out)
 
 
 if __name__ == "__main__":
