@@ -3,6 +3,9 @@ cycle, and each service's memory over time (peak RSS; growth after the first min
 
     python bench/trial.py [--speeds 2,4,8] [--subjects S1] [--targets 8]      # sustained speed
     python bench/trial.py --memory --speeds 1 --minutes 10                   # RSS over a 10-min trial
+    python bench/trial.py --speeds 0,8 --layouts composed,separate           # both process layouts
+
+The stack is the one ``exo trial`` starts (layout ``composed`` by default, as ``exo trial``).
 
 A cycle is missed when sensor_io had no reference for it within its lockstep timeout
 (``missed_reference``) or fell more than one period behind the wall-clock schedule of --speed
@@ -12,6 +15,7 @@ A cycle is missed when sensor_io had no reference for it within its lockstep tim
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 import threading
 import time
@@ -29,20 +33,22 @@ from exo_runtime.session import zenoh_config  # noqa: E402
 from exo_ul8 import keys  # noqa: E402
 from exo_ul8.errors import DecodeError  # noqa: E402
 from exo_ul8.messages import Status  # noqa: E402
+from services.trial.main import TRIAL_LAYOUT  # noqa: E402
 from services.trial.protocol import ProtocolTiming  # noqa: E402
 from services.trial.runner import REQUIRED, TrialRunner  # noqa: E402
 
 CONFIG = str(Path(__file__).resolve().parents[1] / "deploy" / "config" / "default.toml")
 
 
-def run_once(speed: float, subjects: list[str], targets: int, timing: ProtocolTiming, sample_rss: bool) -> dict:
-    out = RESULTS / f"trial_speed{speed:g}"
+def run_once(speed: float, subjects: list[str], targets: int, timing: ProtocolTiming, sample_rss: bool,
+             layout: str = TRIAL_LAYOUT) -> dict:
+    out = RESULTS / f"trial_speed{speed:g}_{layout}"
     mcap = out / "trial.mcap"
     counters: dict[str, dict] = {}
     rss: dict[str, list[tuple[float, int]]] = {}
     stop = threading.Event()
     with LocalStack(out / "logs") as st:
-        for name, module, args in default_services(CONFIG, "right", speed, mcap):
+        for name, module, args in default_services(CONFIG, "right", speed, mcap, layout=layout):
             st.spawn(name, module, args)
         s = zenoh.open(zenoh_config(mode="peer", connect=[st.endpoint]))
 
@@ -85,7 +91,8 @@ def run_once(speed: float, subjects: list[str], targets: int, timing: ProtocolTi
             s.close()
     missed = after.get("missed_reference", 0) - before.get("missed_reference", 0)
     late = after.get("late_cycles", 0) - before.get("late_cycles", 0)
-    r = {"speed": speed, "wall_s": wall, "sim_s": sim_s, "achieved_speed": sim_s / wall if wall else 0,
+    r = {"speed": speed, "layout": layout, "wall_s": wall, "sim_s": sim_s,
+         "achieved_speed": sim_s / wall if wall else 0,
          "missed_reference": missed, "late_cycles": late, "moves": len(result.moves),
          "touched": sum(m.touched for m in result.moves)}
     if sample_rss:
@@ -105,6 +112,9 @@ def main() -> None:
     ap.add_argument("--speeds", default="2,4,8")
     ap.add_argument("--subjects", default="S1")
     ap.add_argument("--targets", type=int, default=8)
+    ap.add_argument("--layouts", default=TRIAL_LAYOUT, help=f"process layouts, comma-separated (default "
+                    f"{TRIAL_LAYOUT}, as exo trial); every speed runs once per layout, interleaved per repeat")
+    ap.add_argument("--repeat", type=int, default=1, help="runs of every (speed, layout); the table shows medians")
     ap.add_argument("--memory", action="store_true", help="sample each service's RSS every second")
     ap.add_argument("--minutes", type=float, default=None,
                     help="with --memory: stretch familiarisation so the trial lasts about this long in sim time")
@@ -116,14 +126,25 @@ def main() -> None:
         per_block_moves = args.targets * 2 * 3.9 + timing.rest_s
         fam = max(timing.familiarize_s, args.minutes * 60 / blocks - per_block_moves)
         timing = ProtocolTiming(familiarize_s=fam)
-    runs = [run_once(float(sp), subjects, args.targets, timing, args.memory) for sp in args.speeds.split(",")]
-    print_table("simulated trial on the distributed stack", runs,
-                ["speed", "achieved_speed", "wall_s", "sim_s", "missed_reference", "late_cycles", "touched", "moves"])
+    runs = [run_once(float(sp), subjects, args.targets, timing, args.memory, layout)
+            for _ in range(max(1, args.repeat)) for sp in args.speeds.split(",") for layout in args.layouts.split(",")]
+    rows = []
+    for sp in args.speeds.split(","):
+        for layout in args.layouts.split(","):
+            rs = [r for r in runs if r["speed"] == float(sp) and r["layout"] == layout]
+            row = {k: statistics.median(r[k] for r in rs) for k in ("achieved_speed", "wall_s", "sim_s",
+                                                                   "missed_reference", "late_cycles", "touched")}
+            row.update(speed=float(sp), layout=layout, moves=rs[0]["moves"], runs=len(rs),
+                       achieved_each=" ".join(f"{r['achieved_speed']:.2f}" for r in rs))
+            rows.append(row)
+    print_table(f"simulated trial on the distributed stack (medians of {max(1, args.repeat)} interleaved runs)", rows,
+                ["speed", "layout", "achieved_speed", "achieved_each", "wall_s", "sim_s", "missed_reference",
+                 "late_cycles", "touched", "moves"])
     if args.memory:
-        rows = [dict(service=n, **v) for r in runs for n, v in r["rss"].items()]
-        print_table("peak RSS per service (MB)", rows,
+        rss_rows = [dict(service=n, **v) for r in runs for n, v in r["rss"].items()]
+        print_table("peak RSS per service (MB)", rss_rows,
                     ["service", "peak_first_min_mb", "peak_after_first_min_mb", "end_mb", "samples"])
-    save("trial_memory" if args.memory else "trial_speed", {"runs": runs})
+    save("trial_memory" if args.memory else "trial_speed", {"rows": rows, "runs": runs})
 
 
 if __name__ == "__main__":
