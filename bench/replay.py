@@ -5,11 +5,12 @@ against the bare interpreter start-up, measured in the same run.
     python bench/replay.py [--samples 30000] [--repeat 3] [--file EXISTING.mcap] [--baseline-tree DIR]
 
 Cases, interleaved in every repeat: the bare interpreter, read + decode alone, ``exo replay`` as users
-run it (``--jobs`` default: one process per arm on 2+ cores), ``--jobs 1`` (both arms in one process)
-and, with ``--baseline-tree DIR`` (another checkout with its own ``.venv``, e.g. main), that tree's
-``exo replay`` of the same file; the outputs of every case are compared byte for byte. Wall time and
-CPU time (user + system of the child and its workers) are both reported: on a shared machine the CPU
-time is the steadier figure. Goal: >= 20,000 samples/s for 30,000 samples, start-up included.
+run it (``--jobs`` default: one process per arm when a core is spare), ``--jobs 1`` (both arms in one
+process), ``--jobs 2`` (a process per arm) and, with ``--baseline-tree DIR`` (another checkout with
+its own ``.venv``, e.g. main), that tree's ``exo replay`` of the same file; the outputs of every case
+are compared byte for byte. Wall time and CPU time (user + system of the child and its workers) are
+both reported: on a shared machine the CPU time is the steadier figure. Goal: >= 20,000 samples/s
+for 30,000 samples, start-up included.
 """
 
 from __future__ import annotations
@@ -63,7 +64,7 @@ def main() -> None:
         n = int(subprocess.run([sys.executable, "-c", READ_ONLY, str(src)], check=True, capture_output=True,
                                text=True, cwd=ROOT).stdout)
         outs = {"exo replay (recorded schedule)": Path(d) / "out.mcap",
-                "exo replay --jobs 1": Path(d) / "out_jobs1.mcap"}
+                "exo replay --jobs 1": Path(d) / "out_jobs1.mcap", "exo replay --jobs 2": Path(d) / "out_jobs2.mcap"}
         cases: dict[str, tuple[list[str], Path]] = {
             "python start-up (baseline)": ([sys.executable, "-c", "pass"], ROOT),
             "read + decode only (baseline)": ([sys.executable, "-c", READ_ONLY, str(src)], ROOT),
@@ -71,6 +72,8 @@ def main() -> None:
                                                 "--out", str(outs["exo replay (recorded schedule)"])], ROOT),
             "exo replay --jobs 1": ([sys.executable, "-m", "exo_runtime.cli", "replay", str(src), "--out",
                                      str(outs["exo replay --jobs 1"]), "--jobs", "1"], ROOT),
+            "exo replay --jobs 2": ([sys.executable, "-m", "exo_runtime.cli", "replay", str(src), "--out",
+                                     str(outs["exo replay --jobs 2"]), "--jobs", "2"], ROOT),
         }
         if args.baseline_tree:
             base = Path(args.baseline_tree).resolve()

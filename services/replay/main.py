@@ -11,7 +11,7 @@ reference's ``mode`` and ``scheme`` and the recorded torque's ``scheme`` at each
 first sample (q_ref starts at the first sample's q).
 
 Both arms' pipelines are independent, so with ``--jobs 2`` (the default where a recording holds both
-arms, the machine has more than one core and ``fork`` exists) each arm runs in its own process,
+arms, ``fork`` exists and the machine has a core to spare: :func:`_jobs`) each arm runs in its own process,
 forked after the imports and the schedule: a worker reads its arm's samples and returns the encoded
 torques and references; the parent walks the recording in its log-time order and writes the same
 records in the same order as ``--jobs 1`` (the output file is byte-identical; tested). A sample whose
@@ -208,9 +208,18 @@ def _results(conn: Any, arm: str) -> Iterator[_Result]:
 
 
 def _jobs(jobs: int | None, arms_present: list[str]) -> int:
+    """2 (a process per arm) or 1. Automatic (``jobs`` None): 2 with both arms, ``fork``, 2+ cores and
+    about a core free (1-minute load average at most cores - 1): the parallel pass costs ~15 % more
+    CPU in all (the parent reads the file again, results cross a pipe), so on a machine already busy it
+    is slower in wall time too (measured at load 12 on 2 cores: 14.9 s vs 13.4 s)."""
     if jobs is None:
+        cores = os.cpu_count() or 1
+        try:
+            load = os.getloadavg()[0]
+        except OSError:
+            load = 0.0
         fork = "fork" in multiprocessing.get_all_start_methods()
-        jobs = 2 if fork and (os.cpu_count() or 1) > 1 else 1
+        jobs = 2 if fork and cores > 1 and load <= cores - 1 else 1
     return 2 if jobs >= 2 and len(arms_present) == 2 else 1
 
 
@@ -339,7 +348,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
                    help="run one scheme for the whole file instead of the recorded schedule")
     p.add_argument("--jobs", type=int, choices=(1, 2), default=None,
                    help="1: both arms in this process; 2: one process per arm (the same output bytes); "
-                        "default 2 where the recording holds both arms and the machine has 2+ cores")
+                        "default 2 where the recording holds both arms and the machine has a core to spare")
 
 
 def run(args: argparse.Namespace) -> int:
