@@ -64,6 +64,9 @@ MAX_STALE_WINDOW_S = 0.1
 # Table I (N·m): positive rotation = second column, negative rotation = third column.
 TABLE_I_POS = [14.49, 13.13, 11.59, 10.75, 3.39, 2.11, 2.67]
 TABLE_I_NEG = [15.62, 8.90, 11.63, 8.76, 1.42, 1.55, 1.98]
+#: default white-noise std per wrench axis [fx fy fz tx ty tz] (N, N·m) of ``estimator.kalman.sensor_noise_*``:
+#: an ATI Mini40-class sensor's resolution order (0.15 N force, 0.05 m x that in torque)
+SENSOR_NOISE_DEFAULT = [0.15, 0.15, 0.15, 0.0075, 0.0075, 0.0075]
 
 SPEC: dict[str, Field] = {
     "loop.rate_hz": Field("float", 100.0, lo=10.0, hi=5000.0, unit="Hz", doc="control/sample rate"),
@@ -78,15 +81,47 @@ SPEC: dict[str, Field] = {
     "estimator.kalman.r_forearm": Field("float", [4.0] * 5, (5,), 1e-9, 1e9, unit="(N·m)^2"),
     "estimator.kalman.r_handle": Field("float", [4.0] * 7, (7,), 1e-9, 1e9, unit="(N·m)^2"),
     "estimator.kalman.model": Field(
-        "str", "paper", choices=("paper", "per_cuff"),
-        doc="scheme B measurement model: paper (eq. 8-17, state Γ) or per_cuff (beyond the paper: state = "
-            "the 15 per-cuff contributions, Γ̂ = their sum; docs/tuning.md)"),
+        "str", "paper", choices=("paper", "per_cuff", "wrench"),
+        doc="scheme B measurement model: paper (eq. 8-17, state Γ), per_cuff (beyond the paper: state = "
+            "the 15 per-cuff contributions, Γ̂ = their sum) or wrench (beyond the paper: state = the 3 sensors' "
+            "wrenches, R = diag(sensor_noise_s^2), Γ̂ = Σ_s J_s^T x̂_s; docs/tuning.md)"),
     "estimator.kalman.q_upper": Field("float", [400.0] * 3, (3,), 1e-9, 1e9, unit="(N·m)^2/s",
                                       doc="per_cuff model: process noise of (Ju^T Fu)_1:3"),
     "estimator.kalman.q_forearm": Field("float", [400.0] * 5, (5,), 1e-9, 1e9, unit="(N·m)^2/s",
                                         doc="per_cuff model: process noise of (Jf^T Ff)_1:5"),
     "estimator.kalman.q_handle": Field("float", [400.0] * 7, (7,), 1e-9, 1e9, unit="(N·m)^2/s",
                                        doc="per_cuff model: process noise of (Jw^T Fw)_1:7"),
+    "estimator.kalman.q_wrench_upper": Field(
+        "float", [100.0, 100.0, 100.0, 1.0, 1.0, 1.0], (6,), 1e-9, 1e9, unit="N^2/s (fx fy fz), (N·m)^2/s (tx ty tz)",
+        doc="wrench model: process noise of the upper-arm sensor's wrench per axis (a random walk each)"),
+    "estimator.kalman.q_wrench_forearm": Field(
+        "float", [100.0, 100.0, 100.0, 1.0, 1.0, 1.0], (6,), 1e-9, 1e9, unit="N^2/s (fx fy fz), (N·m)^2/s (tx ty tz)",
+        doc="wrench model: process noise of the forearm sensor's wrench per axis"),
+    "estimator.kalman.q_wrench_handle": Field(
+        "float", [100.0, 100.0, 100.0, 1.0, 1.0, 1.0], (6,), 1e-9, 1e9, unit="N^2/s (fx fy fz), (N·m)^2/s (tx ty tz)",
+        doc="wrench model: process noise of the handle sensor's wrench per axis"),
+    "estimator.kalman.q_adapt_tau_s": Field(
+        "float", 0.0, lo=0.0, hi=60.0, unit="s",
+        doc="wrench model only: window of the innovation-adaptive process noise (Mohamed & Schwarz 1999: "
+            "Q = K C K^T, C the innovation variance over this exponential window); 0 = fixed Q"),
+    "estimator.kalman.q_adapt_bounds": Field(
+        "float", [0.1, 10.0], (2,), 1e-3, 1e3,
+        doc="the adaptive Q stays within [lower, upper] x q_wrench_* (lower <= 1 <= upper)"),
+    "estimator.kalman.r_model": Field(
+        "str", "diagonal", choices=("diagonal", "sensor"),
+        doc="scheme B measurement noise: diagonal (the constant r_upper/r_forearm/r_handle) or sensor (per_cuff "
+            "model only: R_k = J_s(q_k)^T diag(sensor_noise_s^2) J_s(q_k) per sensor block, the sensor noise "
+            "mapped to the contributions at the sample's pose; docs/tuning.md)"),
+    "estimator.kalman.sensor_noise_upper": Field(
+        "float", SENSOR_NOISE_DEFAULT, (6,), 1e-6, 100.0, unit="N (fx fy fz), N·m (tx ty tz)",
+        doc="r_model sensor and the wrench model: white-noise std of the upper-arm sensor per axis "
+            "[fx fy fz tx ty tz], its frame"),
+    "estimator.kalman.sensor_noise_forearm": Field(
+        "float", SENSOR_NOISE_DEFAULT, (6,), 1e-6, 100.0, unit="N (fx fy fz), N·m (tx ty tz)",
+        doc="r_model sensor: white-noise std of the forearm sensor per axis [fx fy fz tx ty tz], its frame"),
+    "estimator.kalman.sensor_noise_handle": Field(
+        "float", SENSOR_NOISE_DEFAULT, (6,), 1e-6, 100.0, unit="N (fx fy fz), N·m (tx ty tz)",
+        doc="r_model sensor: white-noise std of the handle sensor per axis [fx fy fz tx ty tz], its frame"),
     "reference.scheme": Field("str", "A", choices=("A", "B")),
     "reference.mode": Field("str", "admittance", choices=("admittance", "mirror")),
     "reference.pd.kp": _v7([0.25, 0.25, 0.3, 0.35, 1.0, 1.5, 1.5], 0.0, 100.0, "rad/s/(N·m)"),
@@ -300,6 +335,20 @@ def _cross_check(values: dict[str, Any], arm: str) -> None:
         j = int(bad[0])
         raise ConfigError(
             f"config key 'limits.q_min' (arm {arm}): j{j + 1} minimum {lo[j]:g} is not below q_max {hi[j]:g}"
+        )
+    lo_a, hi_a = values["estimator.kalman.q_adapt_bounds"]
+    if not lo_a <= 1.0 <= hi_a:
+        raise ConfigError(f"config key 'estimator.kalman.q_adapt_bounds' (arm {arm}): need lower <= 1 <= upper, "
+                          f"got [{lo_a:g}, {hi_a:g}]")
+    if values["estimator.kalman.q_adapt_tau_s"] > 0.0 and values["estimator.kalman.model"] != "wrench":
+        raise ConfigError(
+            f"config key 'estimator.kalman.q_adapt_tau_s' (arm {arm}): the adaptive Q needs estimator.kalman.model = "
+            f"'wrench', got {values['estimator.kalman.model']!r}")
+    if values["estimator.kalman.r_model"] == "sensor" and values["estimator.kalman.model"] != "per_cuff":
+        raise ConfigError(
+            f"config key 'estimator.kalman.r_model' (arm {arm}): 'sensor' needs estimator.kalman.model = "
+            f"'per_cuff', got {values['estimator.kalman.model']!r} (the paper model's r holds the cuffs' "
+            "disagreement as well as the sensor noise: docs/tuning.md)"
         )
     window_s = values["watchdog.stale_cycles"] / float(values["loop.rate_hz"])
     if window_s > MAX_STALE_WINDOW_S + 1e-12:

@@ -57,7 +57,17 @@ _SELECT: np.ndarray = np.eye(len(SENSORS) * N_JOINTS)[MEAS_INDEX]
 #: scheme B's measurement models (``estimator.kalman.model``): "paper" = eq. 8-17 (state Γ (7), H =
 #: H_MEAS: every cuff measures the whole Γ); "per_cuff" = state z̄ (15) (each cuff's own share, a
 #: random walk each), H = I15, output Γ̂ = H_MEAS^T z̄ = Σ_s (J_s^T F_s)_j (beyond the paper)
-KALMAN_MODELS: tuple[str, ...] = ("paper", "per_cuff")
+KALMAN_MODELS: tuple[str, ...] = ("paper", "per_cuff", "wrench")
+#: size of the "wrench" model's state and measurement: the three sensors' wrenches [fx fy fz tx ty tz]
+N_WRENCH: int = 6 * len(SENSORS)  # 18
+#: scheme B's measurement-noise models (``estimator.kalman.r_model``): "diagonal" = the constant
+#: diag(r_upper, r_forearm, r_handle); "sensor" (per_cuff only) = R_k = J_s(q_k)^T Σ_s J_s(q_k) per
+#: sensor block, Σ_s = diag(sensor_noise_s^2) per wrench axis (the noise where it enters: the sensor)
+R_MODELS: tuple[str, ...] = ("diagonal", "sensor")
+#: (start, end, reach) of each sensor's block of z̄ (SENSORS order): z̄[a:b] = (J_s[:, :n]^T F_s)
+MEAS_BLOCKS: tuple[tuple[int, int, int], ...] = tuple(
+    (sum(SENSOR_REACH[t] for t in SENSORS[:i]), sum(SENSOR_REACH[t] for t in SENSORS[:i + 1]), SENSOR_REACH[s])
+    for i, s in enumerate(SENSORS))
 _ONES_21: np.ndarray = np.ones(len(SENSORS) * N_JOINTS)
 _S0, _S1, _S2 = SENSORS  # the three sensors, in the row order of stacked contributions
 # the finiteness row of HyperGainEstimator's W8 meets exact zeros of the other rows: inf * 0 is NaN by
@@ -105,6 +115,21 @@ def sensor_contributions(
         # F @ J == J^T F, computed without a transpose into the caller's buffer
         np.dot(np.asarray(wrench[s], dtype=np.float64), jacobians[s], out=out[s])
     return out
+
+
+def sensor_noise_covariance(jacobians: Any, sensor_noise: Any, out: np.ndarray | None = None) -> np.ndarray:
+    """R (15, 15) (N·m)^2 of z̄ for white sensor noise of std ``sensor_noise`` (3, 6) per wrench axis
+    [fx fy fz tx ty tz] (N, N·m; rows in SENSORS order) at the pose of ``jacobians`` (three (6, 7)
+    Jacobians in SENSORS order, or a ``{sensor: (6, 7)}`` map): block s is
+    J_s[:, :n_s]^T diag(σ_s^2) J_s[:, :n_s] (the noise v_s of F_s seen in J_s^T F_s), zero across sensors
+    (independent sensors). The handle block (7 x 7 from 6 axes) has rank 6 at most."""
+    sig = np.asarray(sensor_noise, dtype=np.float64)
+    Js = [jacobians[s] for s in SENSORS] if isinstance(jacobians, Mapping) else list(jacobians)
+    R = np.zeros((N_MEAS, N_MEAS)) if out is None else out
+    for (a, b, n), J, sg in zip(MEAS_BLOCKS, Js, sig, strict=True):
+        A = np.asarray(J, dtype=np.float64)[:, :n] * sg[:, None]  # diag(σ) J_s (6, n)
+        R[a:b, a:b] = A.T @ A
+    return R
 
 
 def measurement_vector(contrib: Mapping[str, np.ndarray] | np.ndarray) -> np.ndarray:
@@ -176,6 +201,8 @@ class FilterpyRecursion:
         self.H = np.zeros((dim_z, dim_x))
         self.R = np.eye(dim_z)
         self.K = np.zeros((dim_x, dim_z))
+        self.y = np.zeros((dim_z, 1))  #: innovation of the last update (filterpy's ``y``)
+        self.S = np.eye(dim_z)  #: its covariance H P- H^T + R (filterpy's ``S``)
         self._I = np.eye(dim_x)
 
     def predict(self) -> None:
@@ -194,6 +221,7 @@ class FilterpyRecursion:
         PHT = np.dot(self.P, H.T)
         S = np.dot(H, PHT) + R
         SI = np.linalg.inv(S)
+        self.y, self.S = y, S  # filterpy keeps them too (references, no copy)
         self.K = np.dot(PHT, SI)
         self.x = self.x + np.dot(self.K, y)
         I_KH = self._I - np.dot(self.K, H)
@@ -243,7 +271,8 @@ class KalmanEstimator:
     """
 
     def __init__(self, q: Any, r_upper: Any, r_forearm: Any, r_handle: Any, dt: float, *,
-                 model: str = "paper", rtol: float = 1e-15, max_schedule: int = 500):
+                 model: str = "paper", rtol: float = 1e-15, max_schedule: int = 500,
+                 sensor_noise: Any | None = None, q_adapt: tuple[float, float, float] | None = None):
         if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0.0):
             raise ConfigError(f"loop.rate_hz: the time step must be a finite number > 0 s, got {dt!r}")
         if not (0.0 < rtol < 1e-3) or max_schedule < 1:
@@ -252,25 +281,62 @@ class KalmanEstimator:
             raise ConfigError(f"estimator.kalman.model: {model!r} is not one of {list(KALMAN_MODELS)}")
         self.model: str = model
         self._rtol, self._max_schedule = float(rtol), int(max_schedule)
-        self._nx = nx = N_JOINTS if model == "paper" else N_MEAS
-        self._H = H_MEAS.copy() if model == "paper" else np.eye(N_MEAS)
-        #: Γ̂ = _G @ x̂ (per_cuff), None when the state is Γ̂ itself (paper)
-        self._G: np.ndarray | None = None if model == "paper" else np.ascontiguousarray(H_MEAS.T)
-        self._kf = FilterpyRecursion(dim_x=nx, dim_z=N_MEAS)
+        wrench = model == "wrench"
+        self._nx = nx = {"paper": N_JOINTS, "per_cuff": N_MEAS, "wrench": N_WRENCH}[model]
+        #: the measurement's size, its selection from the input buffer (z = sel @ buffer.ravel())
+        self._nz = nz = N_WRENCH if wrench else N_MEAS
+        self._sel = np.eye(N_WRENCH) if wrench else _SELECT
+        self._meas_index = np.arange(N_WRENCH) if wrench else MEAS_INDEX
+        self._H = H_MEAS.copy() if model == "paper" else np.eye(nx)
+        #: Γ̂ = _G @ x̂ (per_cuff), None when the state is Γ̂ itself (paper) or Γ̂ depends on the pose (wrench)
+        self._G: np.ndarray | None = np.ascontiguousarray(H_MEAS.T) if model == "per_cuff" else None
+        self._kf = FilterpyRecursion(dim_x=nx, dim_z=nz)
         self._kf.F = np.eye(nx)
         self._kf.H = self._H.copy()
-        self._v = np.zeros(nx + len(SENSORS) * N_JOINTS)  # [x̂ (n); stacked contributions (21)]
-        self._c = self._v[nx:].reshape(len(SENSORS), N_JOINTS)  # view into _v
+        n_in = N_WRENCH if wrench else len(SENSORS) * N_JOINTS
+        self._v = np.zeros(nx + n_in)  # [x̂ (n); stacked contributions (21) | wrenches (18)]
+        #: view into _v: the stacked contributions (3, 7), or the wrenches (3, 6) of the wrench model
+        self._c = self._v[nx:].reshape(len(SENSORS), n_in // len(SENSORS))
         self._x = self._v[:nx]  # view into _v: the state x̂
         self._xn = np.zeros(nx)
         self._g = np.zeros(N_JOINTS)  # per_cuff: Γ̂ of the last step
+        #: r_model "sensor": the per-axis sensor noise std (3, 6) (None: the constant diagonal R)
+        self._sigma: np.ndarray | None = None
+        self._Rk = np.zeros((N_MEAS, N_MEAS))  # r_model sensor: R of the current step
+        if sensor_noise is not None and model != "per_cuff":
+            raise ConfigError(f"estimator.kalman.r_model: 'sensor' needs estimator.kalman.model = 'per_cuff', "
+                              f"got {model!r}")
         self._set_params(q, r_upper, r_forearm, r_handle, dt)
+        self._set_sigma(sensor_noise)
+        #: innovation-adaptive Q (wrench model): (a = Δt/τ, lower factor, upper factor) or None (fixed Q)
+        self._adapt: tuple[float, float, float] | None = None
+        if q_adapt is not None:
+            self._set_adapt(q_adapt)
         self._P0 = self.dt * np.diag(self._q)
-        self._initial: _Schedule | None = self._schedule_from(self._P0)  # reused by reset() while the noise model holds
-        self._load(self._initial)
+        self._initial: _Schedule | None = None
+        if self._adapt is not None:
+            self._load_adaptive(np.diag(self._P0).copy())
+        elif self._sigma is None:
+            self._initial = self._schedule_from(self._P0)  # reused by reset() while the noise model holds
+            self._load(self._initial)
+        else:
+            self._load_time_varying(self._P0)
 
     # -- configuration
     def _set_params(self, q: Any, r_upper: Any, r_forearm: Any, r_handle: Any, dt: float) -> None:
+        if self.model == "wrench":  # q (18) = q_wrench_*, r_* = the variances (6,) of sensor_noise_*
+            qa = np.asarray(q, dtype=np.float64)
+            if qa.shape != (N_WRENCH,):
+                raise ConfigError(f"estimator.kalman.q_wrench_upper/forearm/handle: expected {N_WRENCH} values "
+                                  f"(6 per sensor) in all, got shape {qa.shape}")
+            self._q = np.concatenate([_vector(f"estimator.kalman.q_wrench_{s}", qa[6 * i:6 * i + 6], 6, positive=True)
+                                      for i, s in enumerate(SENSORS)])
+            self._r = np.concatenate([_vector(f"estimator.kalman.sensor_noise_{s} (variance)", v, 6, positive=True)
+                                      for s, v in zip(SENSORS, (r_upper, r_forearm, r_handle), strict=True)])
+            self.dt = float(dt)
+            self._kf.Q = self.dt * np.diag(self._q)
+            self._kf.R = np.diag(self._r)
+            return
         if self.model == "paper":
             self._q = _vector("estimator.kalman.q", q, N_JOINTS, positive=True)
         else:
@@ -291,10 +357,97 @@ class KalmanEstimator:
         self._kf.Q = self.dt * np.diag(self._q)
         self._kf.R = np.diag(self._r)
 
+    def _set_sigma(self, sensor_noise: Any | None) -> None:
+        if sensor_noise is None:
+            self._sigma = None
+            return
+        sig = np.array(sensor_noise, dtype=np.float64)
+        if sig.shape != (len(SENSORS), 6):
+            raise ConfigError(f"estimator.kalman.sensor_noise_upper/forearm/handle: expected (3, 6) values "
+                              f"(6 axes per sensor), got shape {sig.shape}")
+        self._sigma = np.stack([_vector(f"estimator.kalman.sensor_noise_{s}", sig[i], 6, positive=True)
+                                for i, s in enumerate(SENSORS)])
+
+    @property
+    def r_model(self) -> str:
+        """``estimator.kalman.r_model`` of this filter: "diagonal" or "sensor"."""
+        return "diagonal" if self._sigma is None else "sensor"
+
+    @property
+    def sensor_noise(self) -> np.ndarray | None:
+        """r_model sensor: the per-axis sensor-noise std (3, 6) (N, N·m), a copy; None otherwise."""
+        return None if self._sigma is None else self._sigma.copy()
+
+    def _set_adapt(self, q_adapt: tuple[float, float, float]) -> None:
+        tau, lo, hi = (float(v) for v in q_adapt)
+        if self.model != "wrench":
+            raise ConfigError(f"estimator.kalman.q_adapt_tau_s: the adaptive Q needs estimator.kalman.model = "
+                              f"'wrench', got {self.model!r}")
+        if not (math.isfinite(tau) and tau > 0.0):
+            raise ConfigError(f"estimator.kalman.q_adapt_tau_s: must be a finite number > 0 s, got {tau!r}")
+        if not (0.0 < lo <= 1.0 <= hi < math.inf):
+            raise ConfigError(f"estimator.kalman.q_adapt_bounds: need 0 < lower <= 1 <= upper, got [{lo}, {hi}]")
+        self._adapt = (min(1.0, self.dt / tau), lo, hi)
+
+    def _load_adaptive(self, P_diag: np.ndarray) -> None:
+        """Adaptive Q: no precomputed schedule (the gain follows the data), the diagonal recursion."""
+        self._load_time_varying(np.diag(P_diag))
+        self._Pd = P_diag.copy()  # posterior covariance, diagonal (Q, R, P0 diagonal and H = I)
+        self._qk = self._q.copy()  # the current Q intensity (18,)
+        self._cbar = self.dt * self._q + self._r  # windowed innovation variance, from the model's S
+        self._ek = np.zeros(N_WRENCH)
+        self._Sk = self._cbar.copy()
+        self._Kk = np.zeros(N_WRENCH)
+
+    @property
+    def q_adapt(self) -> tuple[float, float, float] | None:
+        """(τ s, lower, upper factor) of the innovation-adaptive Q, None when Q is fixed."""
+        if self._adapt is None:
+            return None
+        a, lo, hi = self._adapt
+        return (self.dt / a, lo, hi)
+
+    @property
+    def q_current(self) -> np.ndarray:
+        """The process-noise intensity of the next step ((N·m)^2/s or N^2/s), a copy: the configured q,
+        or the adapted one."""
+        return self._q.copy() if self._adapt is None else self._qk.copy()
+
+    def _adaptive_step(self, jacobians: Any) -> np.ndarray:
+        """Wrench model with innovation-based adaptive Q (Mohamed & Schwarz 1999, Q̂ = K Ĉ K^T with Ĉ the
+        innovation covariance over an exponential window τ; Mehra 1970), diagonal: one Kalman step
+        (eq. 14-17, elementwise since every matrix is diagonal) with the current Q̂, then Q̂ for the next
+        step from this innovation. Q̂ stays within [lower, upper] x the configured q (bounded), the gain
+        in (0, 1): Γ̂ stays a weighted average of measured wrenches mapped by J_s^T."""
+        if jacobians is None:
+            raise ValueError("estimator.kalman.model = 'wrench': the step needs the sample's sensor Jacobians")
+        a, lo, hi = self._adapt  # type: ignore[misc]
+        dt, r, q = self.dt, self._r, self._q
+        Pp = self._Pd + dt * self._qk
+        S = Pp + r
+        e = self._c.ravel() - self._x
+        K = Pp / S
+        self._x[:] = self._x + K * e
+        IK = 1.0 - K
+        self._Pd = IK * IK * Pp + K * K * r  # Joseph form
+        self._cbar = (1.0 - a) * self._cbar + a * (e * e)
+        self._qk = np.clip(K * K * self._cbar / dt, lo * q, hi * q)
+        self._ek, self._Sk, self._Kk = e, S, K
+        self._k += 1
+        return self._wrench_output(jacobians)
+
+    def _load_time_varying(self, P_start: np.ndarray) -> None:
+        """r_model sensor: no precomputed schedule (R_k depends on the pose), filterpy's recursion every step."""
+        self._M = np.zeros((0, self._nx, self._nx + len(SENSORS) * N_JOINTS))
+        self._Ps = np.zeros((0, self._nx, self._nx))
+        self._n, self._k, self._ss = 0, 0, None
+        self._P_load = P_start.copy()
+        self._kf.P = P_start.copy()
+
     def _gain_matrix(self, K: np.ndarray) -> np.ndarray:
         """M = [I - K H, K S] (n, n + 21) of eq. 16 on [x̂; C]; per_cuff: [M; G M] (15 + 7 rows), so one
         product gives the new state and Γ̂ = G x̂ together."""
-        M = np.hstack((np.eye(self._nx) - K @ self._H, K @ _SELECT))
+        M = np.hstack((np.eye(self._nx) - K @ self._H, K @ self._sel))
         return M if self._G is None else np.vstack((M, self._G @ M))
 
     def _schedule_from(self, P_start: np.ndarray) -> _Schedule:
@@ -304,7 +457,7 @@ class KalmanEstimator:
         kf = self._kf
         kf.x = np.zeros((self._nx, 1))
         kf.P = P_start.copy()
-        z0 = np.zeros(N_MEAS)
+        z0 = np.zeros(self._nz)
         Ms, Ps = [], []
         prev = kf.P
         converged = False
@@ -331,24 +484,41 @@ class KalmanEstimator:
         # steady state (gain matrix, posterior) once converged, else None
         self._ss: tuple[np.ndarray, np.ndarray] | None = (self._M[-1], self._Ps[-1]) if converged else None
 
-    def set_noise(self, q: Any, r_upper: Any, r_forearm: Any, r_handle: Any, dt: float) -> None:
+    def set_noise(self, q: Any, r_upper: Any, r_forearm: Any, r_handle: Any, dt: float,
+                  sensor_noise: Any | None = None) -> None:
         """New Q, R or Δt (of this filter's model), bumplessly: x̂ and the current posterior P are kept,
-        and the recursion (eq. 14-17) continues from that P with the new noise model."""
+        and the recursion (eq. 14-17) continues from that P with the new noise model. ``sensor_noise``
+        (3, 6): the per-axis std of r_model sensor (None: the diagonal r_*)."""
+        if sensor_noise is not None and self.model != "per_cuff":
+            raise ConfigError("estimator.kalman.r_model: 'sensor' needs estimator.kalman.model = 'per_cuff'")
         P_now = self.P
         self._set_params(q, r_upper, r_forearm, r_handle, dt)
+        self._set_sigma(sensor_noise)
         self._P0 = self.dt * np.diag(self._q)
         self._initial = None  # recomputed on the next reset()
-        self._load(self._schedule_from(P_now))
+        if self._adapt is not None:
+            self._load_adaptive(np.diag(P_now).copy())
+        elif self._sigma is None:
+            self._load(self._schedule_from(P_now))
+        else:
+            self._load_time_varying(P_now)
 
     def reset(self, gamma0: Any | None = None) -> None:
         """Back to eq. 13: Pm[0] = Δt Q and x̂[0] = 0 (or ``gamma0``: the state, (7,) N·m for the paper
         model, e.g. a scheme-A estimate; (15,) per-cuff contributions for per_cuff)."""
-        if self._initial is None:
-            self._initial = self._schedule_from(self._P0)
-        self._load(self._initial)
+        if self._adapt is not None:
+            self._load_adaptive(np.diag(self._P0).copy())
+        elif self._sigma is not None:
+            self._load_time_varying(self._P0)
+        else:
+            if self._initial is None:
+                self._initial = self._schedule_from(self._P0)
+            self._load(self._initial)
         self._x[:] = 0.0 if gamma0 is None else _vector("gamma0", gamma0, self._nx)
         if self._G is not None:
             self._g[:] = self._G.dot(self._x)
+        elif self.model == "wrench":
+            self._g[:] = 0.0  # Γ̂ of the state needs a pose: 0 until the first step
 
     # -- state
     @property
@@ -359,7 +529,7 @@ class KalmanEstimator:
     @property
     def gamma(self) -> np.ndarray:
         """Γ̂ (7,) N·m after the last step, a new array (paper: = :attr:`x`)."""
-        return self._x.copy() if self._G is None else self._g.copy()
+        return self._x.copy() if self.model == "paper" else self._g.copy()
 
     @property
     def P(self) -> np.ndarray:
@@ -368,21 +538,30 @@ class KalmanEstimator:
         k = self._k
         if k == 0:
             return self._P_load.copy()
+        if self._adapt is not None:
+            return np.diag(self._Pd)
+        if self._sigma is not None:
+            return self._kf.P.copy()
         if k <= self._n:
             return self._Ps[k - 1].copy()
         return self._ss[1].copy() if self._ss is not None else self._kf.P.copy()
 
     @property
     def K(self) -> np.ndarray:
-        """Kalman gain (n, 15) used by the last step (of the next step before the first)."""
+        """Kalman gain (n, 15) used by the last step (of the next step before the first; r_model sensor:
+        zeros before the first step, R_k being unknown until the pose is)."""
         k = self._k
+        if self._adapt is not None:
+            return np.diag(self._Kk)
+        if self._sigma is not None:
+            return self._kf.K.copy()
         if k > self._n:
             M = self._ss[0] if self._ss is not None else None
             if M is None:
                 return self._kf.K.copy()
         else:
             M = self._M[min(max(k - 1, 0), self._n - 1)]
-        return M[: self._nx, self._nx:] @ _SELECT.T
+        return M[: self._nx, self._nx:] @ self._sel.T
 
     @property
     def converged(self) -> bool:
@@ -410,7 +589,7 @@ class KalmanEstimator:
         P_prev = kf.P
         kf.x = self._x.reshape(self._nx, 1).copy()
         kf.predict()
-        kf.update(self._c.ravel()[MEAS_INDEX])
+        kf.update(self._c.ravel()[self._meas_index])
         self._xn[:] = kf.x[:, 0]
         if np.max(np.abs(kf.P - P_prev)) <= self._rtol * np.max(np.abs(kf.P)):
             self._ss = (self._gain_matrix(kf.K), kf.P.copy())
@@ -423,18 +602,68 @@ class KalmanEstimator:
         contributions into it)."""
         return self._c
 
-    def step(self, contrib: Mapping[str, np.ndarray] | np.ndarray) -> np.ndarray:
+    def step(self, contrib: Mapping[str, np.ndarray] | np.ndarray, jacobians: Any = None) -> np.ndarray:
         """One filter step with this cycle's contributions ({sensor: (7,)} or stacked (3, 7), N·m).
-        Returns Γ̂[k] (7,) N·m, a new array."""
+        ``jacobians``: the three sensor Jacobians (6, 7) of the sample's pose (SENSORS order, or a map),
+        needed by r_model sensor (R_k), ignored otherwise. Returns Γ̂[k] (7,) N·m, a new array."""
         if isinstance(contrib, np.ndarray):
             if contrib is not self._c:
                 self._c[:] = _stacked(contrib, self._c)
         else:
             _stacked(contrib, self._c)
-        return self.step_buffer()
+        return self.step_buffer(jacobians)
 
-    def step_buffer(self) -> np.ndarray:
-        """:meth:`step` on the contributions already in :attr:`input_buffer`. Returns Γ̂[k] (7,), a new array."""
+    @property
+    def innovation(self) -> np.ndarray:
+        """r_model sensor / adaptive Q: the innovation z - x̂⁻ of the last step ((15,) N·m, or the (18,)
+        wrench axes), a copy."""
+        if self._adapt is not None:
+            return self._ek.copy()
+        return self._kf.y[:, 0].copy()
+
+    @property
+    def innovation_cov(self) -> np.ndarray:
+        """r_model sensor / adaptive Q: its covariance S = P⁻ + R_k of the last step, a copy."""
+        if self._adapt is not None:
+            return np.diag(self._Sk)
+        return np.array(self._kf.S, dtype=np.float64)
+
+    def _sensor_step(self, jacobians: Any) -> np.ndarray:
+        """r_model sensor: R_k = J^T Σ J at this pose, then filterpy's predict()/update() (eq. 14-17)."""
+        if jacobians is None:
+            raise ValueError("estimator.kalman.r_model = 'sensor': the step needs the sample's sensor Jacobians")
+        kf = self._kf
+        kf.R = sensor_noise_covariance(jacobians, self._sigma, self._Rk)
+        kf.x = self._x.reshape(self._nx, 1).copy()
+        kf.predict()
+        kf.update(self._c.ravel()[MEAS_INDEX])
+        self._k += 1
+        x = kf.x[:, 0]
+        self._x[:] = x
+        self._g[:] = self._G.dot(x)  # type: ignore[union-attr]  (per_cuff: G is set)
+        return self._g.copy()
+
+    def _wrench_output(self, jacobians: Any) -> np.ndarray:
+        """wrench model: Γ̂_j = Σ_s (J_s^T x̂_s)_j over the joints 1..reach_s of each sensor (7,), new."""
+        if jacobians is None:
+            raise ValueError("estimator.kalman.model = 'wrench': the step needs the sample's sensor Jacobians")
+        Js = [jacobians[s] for s in SENSORS] if isinstance(jacobians, Mapping) else jacobians
+        g = self._g
+        g[:] = 0.0
+        x = self._x
+        for i, (_a, _b, n) in enumerate(MEAS_BLOCKS):
+            g[:n] += x[6 * i:6 * i + 6].dot(Js[i][:, :n])
+        return g.copy()
+
+    def step_buffer(self, jacobians: Any = None) -> np.ndarray:
+        """:meth:`step` on the contributions (wrench model: the wrenches (3, 6)) already in
+        :attr:`input_buffer`. Returns Γ̂[k] (7,), a new array."""
+        if self._sigma is not None:
+            return self._sensor_step(jacobians)
+        if self._adapt is not None:
+            return self._adaptive_step(jacobians)
+        if self.model == "wrench" and jacobians is None:
+            raise ValueError("estimator.kalman.model = 'wrench': the step needs the sample's sensor Jacobians")
         k = self._k
         if k < self._n:
             x = self._M[k].dot(self._v)
@@ -444,6 +673,9 @@ class KalmanEstimator:
             self._online_step()
             x = self._xn.copy() if self._G is None else np.concatenate((self._xn, self._G.dot(self._xn)))
         self._k = k + 1
+        if self.model == "wrench":
+            self._x[:] = x
+            return self._wrench_output(jacobians)
         if self._G is None:
             self._x[:] = x
             return x
@@ -500,18 +732,41 @@ def _check_scheme(scheme: Any, key: str = "estimator.scheme") -> str:
 
 def kalman_args(cfg: Any) -> tuple[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]]:
     """(``estimator.kalman.model``, (q, r_upper, r_forearm, r_handle, Δt)) of an arm config: q is
-    ``estimator.kalman.q`` (7) for the paper model, [q_upper; q_forearm; q_handle] (15) for per_cuff."""
+    ``estimator.kalman.q`` (7) for the paper model, [q_upper; q_forearm; q_handle] (15) for per_cuff,
+    [q_wrench_upper; q_wrench_forearm; q_wrench_handle] (18) for wrench (whose r_* are the per-axis
+    variances sensor_noise_s^2, (6,) each)."""
     model = cfg["estimator.kalman.model"]
+    if model == "wrench":  # q_wrench_* (18) and the variances of sensor_noise_* (6 per sensor)
+        q = np.concatenate([cfg[f"estimator.kalman.q_wrench_{s}"] for s in SENSORS])
+        r = [np.asarray(cfg[f"estimator.kalman.sensor_noise_{s}"], dtype=np.float64) ** 2 for s in SENSORS]
+        return model, (q, r[0], r[1], r[2], cfg.dt)
     q = (cfg["estimator.kalman.q"] if model == "paper"
          else np.concatenate([cfg[f"estimator.kalman.q_{s}"] for s in SENSORS]))
     return model, (q, cfg["estimator.kalman.r_upper"], cfg["estimator.kalman.r_forearm"],
                    cfg["estimator.kalman.r_handle"], cfg.dt)
 
 
+def kalman_sensor_noise(cfg: Any) -> np.ndarray | None:
+    """The per-axis sensor-noise std (3, 6) (N, N·m) of ``estimator.kalman.sensor_noise_*`` when
+    ``estimator.kalman.r_model`` is "sensor", else None (the diagonal r_*)."""
+    if cfg["estimator.kalman.r_model"] != "sensor":
+        return None
+    return np.stack([np.asarray(cfg[f"estimator.kalman.sensor_noise_{s}"], dtype=np.float64) for s in SENSORS])
+
+
+def kalman_q_adapt(cfg: Any) -> tuple[float, float, float] | None:
+    """(τ s, lower, upper) of ``estimator.kalman.q_adapt_tau_s`` / ``q_adapt_bounds``, None when τ = 0 (fixed Q)."""
+    tau = float(cfg["estimator.kalman.q_adapt_tau_s"])
+    if tau <= 0.0:
+        return None
+    lo, hi = (float(v) for v in cfg["estimator.kalman.q_adapt_bounds"])
+    return (tau, lo, hi)
+
+
 def kalman_from_config(cfg: Any) -> KalmanEstimator:
     """Scheme B's filter of the config's ``estimator.kalman.*`` (model and noise), from eq. 13."""
     model, args = kalman_args(cfg)
-    return KalmanEstimator(*args, model=model)
+    return KalmanEstimator(*args, model=model, sensor_noise=kalman_sensor_noise(cfg), q_adapt=kalman_q_adapt(cfg))
 
 
 class Estimator:
@@ -534,7 +789,8 @@ class Estimator:
         self._model = model
         self.hyper = HyperGainEstimator(cfg["estimator.hyper_gains.alpha"])
         self.kalman = kalman_from_config(cfg)
-        self._C = self.kalman.input_buffer  # contributions are computed where scheme B reads them
+        # contributions are computed where scheme B reads them (the wrench model reads the wrenches instead)
+        self._C = self.kalman.input_buffer if self.kalman.model != "wrench" else np.zeros((len(SENSORS), N_JOINTS))
         self._comfort = _Comfort(cfg["comfort.tau_max_pos"], cfg["comfort.tau_max_neg"])
         self.scheme: str = _check_scheme(cfg["estimator.scheme"])
         self.cfg = cfg
@@ -558,14 +814,22 @@ class Estimator:
         self.hyper.set_alpha(cfg["estimator.hyper_gains.alpha"])
         comfort = _Comfort(cfg["comfort.tau_max_pos"], cfg["comfort.tau_max_neg"])
         model, new = kalman_args(cfg)
-        if model != self.kalman.model:  # another state: a new filter from eq. 13
-            log.info("%s arm: scheme B model %s -> %s (filter reset)", self.arm, self.kalman.model, model)
+        sig = kalman_sensor_noise(cfg)
+        r_model = cfg["estimator.kalman.r_model"]
+        if model != self.kalman.model or r_model != self.kalman.r_model or \
+                kalman_q_adapt(cfg) != self.kalman.q_adapt:  # another model: a new filter from eq. 13
+            log.info("%s arm: scheme B model %s/%s -> %s/%s (filter reset)", self.arm, self.kalman.model,
+                     self.kalman.r_model, model, r_model)
             kalman = kalman_from_config(cfg)
-            kalman.input_buffer[:] = self._C
-            self.kalman, self._C = kalman, kalman.input_buffer
+            if kalman.model == "wrench":
+                self.kalman, self._C = kalman, np.array(self._C)
+            else:
+                kalman.input_buffer[:] = self._C
+                self.kalman, self._C = kalman, kalman.input_buffer
         elif any(not np.array_equal(np.asarray(a), np.asarray(b))
-                 for a, b in zip(new, kalman_args(self.cfg)[1], strict=True)):
-            self.kalman.set_noise(*new)
+                 for a, b in zip(new, kalman_args(self.cfg)[1], strict=True)) or (
+                sig is not None and not np.array_equal(sig, self.kalman.sensor_noise)):
+            self.kalman.set_noise(*new, sensor_noise=sig)
         self._comfort = comfort
         self.set_scheme(scheme)
         self.cfg = cfg
@@ -620,6 +884,7 @@ class Estimator:
             J = self._model.sensor_jacobians(sample.q)
             for i, s in enumerate(SENSORS):
                 _f64(w[s]).dot(J[s], rows[i])
+            jac: Any = J
         else:
             m, d, (f_u, f_f, f_h), local, tails = pin_
             q = sample.q
@@ -627,13 +892,15 @@ class Estimator:
                 q = self._model._qv(q)
             _pin_mod.computeJointJacobians(m, d, q)
             gfj = _pin_mod.getFrameJacobian
+            J0, J1, J2 = gfj(m, d, f_u, local), gfj(m, d, f_f, local), gfj(m, d, f_h, local)
+            jac = (J0, J1, J2)  # r_model sensor's R_k (only its columns 1..reach are read)
             try:  # float64 arrays (every decoded or simulated sample): F @ J straight into row i
-                w[_S0].dot(gfj(m, d, f_u, local), rows[0])
-                w[_S1].dot(gfj(m, d, f_f, local), rows[1])
-                w[_S2].dot(gfj(m, d, f_h, local), rows[2])
+                w[_S0].dot(J0, rows[0])
+                w[_S1].dot(J1, rows[1])
+                w[_S2].dot(J2, rows[2])
             except (AttributeError, TypeError):  # lists, other dtypes: the same product after conversion
-                for i, (s, fid) in enumerate(zip(SENSORS, (f_u, f_f, f_h), strict=True)):
-                    _f64(w[s]).dot(gfj(m, d, fid, local), rows[i])
+                for i, s in enumerate(SENSORS):
+                    _f64(w[s]).dot(jac[i], rows[i])
             for i, n_cols in tails:  # frames whose support is not exactly joints 1..reach (see _pinocchio_frames)
                 rows[i][n_cols:] = 0.0
         g8 = self.hyper._W8.dot(flat)  # [Γ̂_A (7); Σ C]
@@ -641,7 +908,12 @@ class Estimator:
             bad = [s for i, s in enumerate(SENSORS) if not np.isfinite(C[i]).all()]
             raise SafetyError(f"non-finite joint torque contribution from sensor(s) {bad or 'sum (overflow)'} "
                               f"(seq {sample.seq})")
-        g_b = self.kalman.step_buffer()
+        kal = self.kalman
+        if kal.model == "wrench":  # its measurement is the wrenches themselves
+            wb = kal.input_buffer
+            for i, s in enumerate(SENSORS):
+                wb[i] = w[s]
+        g_b = kal.step_buffer(jac)
         scheme = self.scheme
         gamma = g8[:N_JOINTS] if scheme == "A" else g_b
         Cc = C.copy()

@@ -42,6 +42,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy.optimize import brentq
@@ -49,7 +50,7 @@ from scipy.signal import lfilter
 from scipy.special import gammainc, gammaincinv
 
 from exo_ul8.errors import ExoError
-from services.estimator.core import H_MEAS, KALMAN_MODELS, N_MEAS, SENSOR_REACH
+from services.estimator.core import H_MEAS, KALMAN_MODELS, N_MEAS, N_WRENCH, SENSOR_REACH
 from services.tune.als import ALSResult, LinearModel, als, innovations, steady_gain
 
 #: samples of a filter's start-up left out of the statistics, per segment
@@ -80,6 +81,10 @@ Q_FLOOR_CUFF = 1e-6
 
 #: channel names of z̄, e.g. "upper.j1", "handle.j7"
 CHANNELS: tuple[str, ...] = tuple(f"{s}.j{j + 1}" for s in SENSOR_REACH for j in range(SENSOR_REACH[s]))
+#: the wrench axes, per sensor
+AXES: tuple[str, ...] = ("fx", "fy", "fz", "tx", "ty", "tz")
+#: channel names of the wrench model's measurement, e.g. "upper.fx", "handle.tz"
+WRENCH_CHANNELS: tuple[str, ...] = tuple(f"{s}.{a}" for s in SENSOR_REACH for a in AXES)
 
 
 class TuningError(ExoError):
@@ -171,11 +176,18 @@ def per_cuff_model(dt: float) -> LinearModel:
                        tuple(np.outer(E[i], E[i]) for i in range(N_MEAS)))
 
 
+def wrench_model(dt: float) -> LinearModel:
+    """The wrench model: A = I18, C = I18, Qw = Δt diag(q) (18), R = diag(σ^2) (18), per wrench axis."""
+    E = np.eye(N_WRENCH)
+    return LinearModel(np.eye(N_WRENCH), np.eye(N_WRENCH), tuple(dt * np.outer(E[i], E[i]) for i in range(N_WRENCH)),
+                       tuple(np.outer(E[i], E[i]) for i in range(N_WRENCH)))
+
+
 def model_of(name: str, dt: float) -> LinearModel:
     """The :class:`LinearModel` of ``estimator.kalman.model`` ``name``."""
     if name not in KALMAN_MODELS:
         raise TuningError(f"unknown scheme B model {name!r}: one of {list(KALMAN_MODELS)}")
-    return paper_model(dt) if name == "paper" else per_cuff_model(dt)
+    return {"paper": paper_model, "per_cuff": per_cuff_model, "wrench": wrench_model}[name](dt)
 
 
 def channel_model(dt: float) -> LinearModel:
@@ -246,13 +258,14 @@ def check_filter(z_segments: Sequence[np.ndarray], q: np.ndarray, r: np.ndarray,
     # whitening: u = W e has identity covariance when S is right
     W = np.linalg.cholesky(Sinv).T
     win = max(1, int(round(NIS_WINDOW_S / dt)))
-    dof = N_MEAS * win  # chi-square quantile: 2 gammaincinv(dof / 2, p)
+    p_ch = m.C.shape[0]  # channels: 15 contributions, 18 wrench axes (model "wrench")
+    dof = p_ch * win  # chi-square quantile: 2 gammaincinv(dof / 2, p)
     lo, hi = 2.0 * gammaincinv(dof / 2.0, 0.025), 2.0 * gammaincinv(dof / 2.0, 0.975)
     lo1, hi1 = 2.0 * gammaincinv(win / 2.0, 0.025), 2.0 * gammaincinv(win / 2.0, 0.975)
     sd = np.sqrt(np.diag(S))
     nis_w, nis_all, act_w, inside_ch, total_ch = [], [], [], 0, 0
     inside_ac, total_ac, max_ac = 0, 0, 0.0
-    cross = np.zeros((N_MEAS, N_MEAS))
+    cross = np.zeros((p_ch, p_ch))
     n_cross = 0
     for y in z_segments:
         e = innovations(m, L, y, np.linalg.pinv(m.C) @ y[0])[BURN_SAMPLES:]
@@ -265,7 +278,7 @@ def check_filter(z_segments: Sequence[np.ndarray], q: np.ndarray, r: np.ndarray,
         act = np.abs(np.diff(y[BURN_SAMPLES - 1:], axis=0)).sum(axis=1)
         act_w.extend(act[: nw * win].reshape(nw, win).mean(axis=1).tolist())
         en = e / sd
-        ch = (en[: nw * win] ** 2).reshape(nw, win, N_MEAS).sum(axis=1)
+        ch = (en[: nw * win] ** 2).reshape(nw, win, p_ch).sum(axis=1)
         inside_ch += int(np.sum((ch >= lo1) & (ch <= hi1)))
         total_ch += ch.size
         cross += en.T @ en
@@ -282,7 +295,7 @@ def check_filter(z_segments: Sequence[np.ndarray], q: np.ndarray, r: np.ndarray,
                 total_ac += rho.size
                 max_ac = max(max_ac, float(np.max(np.abs(rho))))
     nw = np.array(nis_w)
-    mean = float(np.concatenate(nis_all).mean() / N_MEAS) if nis_all else float("nan")
+    mean = float(np.concatenate(nis_all).mean() / p_ch) if nis_all else float("nan")
     rest = moving = max_cc = float("nan")
     if nw.size >= 3:
         order = np.argsort(np.array(act_w), kind="stable")
@@ -306,14 +319,14 @@ def check_filter(z_segments: Sequence[np.ndarray], q: np.ndarray, r: np.ndarray,
                        inside_ch / total_ch if total_ch else float("nan"), max_cc, rest, moving, ceiling)
 
 
-def _usable_segments(z_segments: Sequence[np.ndarray], dt: float) -> list[np.ndarray]:
-    """The segments of at least MIN_SEGMENT_S, checked; TuningError when there are too few."""
+def _usable_segments(z_segments: Sequence[np.ndarray], dt: float, p: int = N_MEAS) -> list[np.ndarray]:
+    """The segments (N_s, p) of at least MIN_SEGMENT_S, checked; TuningError when there are too few."""
     z_segments = [np.asarray(z, dtype=float) for z in z_segments]
     for z in z_segments:
-        if z.ndim != 2 or z.shape[1] != N_MEAS:
-            raise TuningError(f"each segment of contributions must have shape (N, {N_MEAS}), got {z.shape}")
+        if z.ndim != 2 or z.shape[1] != p:
+            raise TuningError(f"each segment of contributions must have shape (N, {p}), got {z.shape}")
         if not np.isfinite(z).all():
-            raise TuningError("non-finite joint-torque contribution in the data")
+            raise TuningError("non-finite joint-torque contribution or wrench in the data")
     min_len = int(round(MIN_SEGMENT_S / dt))
     z_segments = [z for z in z_segments if z.shape[0] >= min_len]
     n = sum(z.shape[0] for z in z_segments)
@@ -395,3 +408,367 @@ def tune_per_cuff(z_segments: Sequence[np.ndarray], dt: float, q0: np.ndarray, r
     before = check_filter(z_segments, q0, r0, dt, "per_cuff")
     after = check_filter(z_segments, q, r, dt, "per_cuff")
     return KalmanTuning(q, r, r.copy(), before, after, n, len(z_segments), n * dt, dt, 0.0, q0, r0, "per_cuff")
+
+
+# ------------------------------------------------------------------ per_cuff, r_model "sensor"
+#: samples per window of the batched likelihood (:func:`block_log_likelihood`) and its filter burn-in
+ML_WINDOW = 400
+ML_BURN = 30
+#: Nelder-Mead evaluations per sensor block (3 log-scale parameters: force, torque, q)
+ML_MAXFEV = 60
+#: the ML's log-scales stay within +-ML_BOUND of the starting point (a factor e^1.5 = 4.5)
+ML_BOUND = 1.5
+
+
+@dataclass(frozen=True)
+class SensorTuning:
+    """Result of :func:`tune_sensor`: per_cuff with r_model "sensor". Units: q (N·m)^2/s (15, CHANNELS
+    order), sigma std per wrench axis (3, 6) (N, N·m), r_mapped (15,) (N·m)^2 = the mean over the
+    usable samples of diag(J_s^T Σ_s J_s), sigma_white the sensor-space white fit the ML started from."""
+
+    q: np.ndarray
+    sigma: np.ndarray
+    sigma_white: np.ndarray
+    r_mapped: np.ndarray
+    before: FilterCheck
+    after: FilterCheck
+    after_diagonal: FilterCheck | None   #: the diagonal-R per_cuff tuning on the same data (for comparison)
+    log_likelihood: tuple[float, float]   #: (at the white fit, at the ML) summed over the blocks
+    n_samples: int
+    n_segments: int
+    duration_s: float
+    dt: float
+    q_before: np.ndarray
+    r_before: np.ndarray
+    model: str = "per_cuff"
+    r_model: str = "sensor"
+
+    def toml(self) -> str:
+        def fmt(a: np.ndarray) -> str:
+            return "[" + ", ".join(f"{float(x):.6g}" for x in a) + "]"
+        qs = _split15(self.q)
+        return ("[estimator.kalman]\n"
+                "# identified by `exo tune kalman --model per_cuff --r-model sensor` (sensor-space white-noise "
+                f"ALS, then maximum likelihood of the innovations) from {self.duration_s:.1f} s of data\n"
+                "model = \"per_cuff\"\nr_model = \"sensor\"\n"
+                + "".join(f"q_{s} = {fmt(qs[s])}\n" for s in SENSOR_REACH)
+                + "".join(f"sensor_noise_{s} = {fmt(self.sigma[i])}\n" for i, s in enumerate(SENSOR_REACH)))
+
+
+def _split15(a: np.ndarray) -> dict[str, np.ndarray]:
+    out, i = {}, 0
+    for s, n in SENSOR_REACH.items():
+        out[s] = a[i:i + n]
+        i += n
+    return out
+
+
+def mapped_noise(jac: np.ndarray, sigma: np.ndarray, max_poses: int = 400) -> np.ndarray:
+    """Mean of diag(R_k) (15,) (N·m)^2 over (up to ``max_poses`` evenly spaced of) the poses of ``jac``
+    (N, 3, 6, 7): the sensor noise of std ``sigma`` (3, 6) seen in each contribution."""
+    from services.estimator.core import sensor_noise_covariance
+
+    idx = np.linspace(0, len(jac) - 1, min(len(jac), max_poses)).astype(int)
+    acc = np.zeros(N_MEAS)
+    for k in idx:
+        acc += np.diag(sensor_noise_covariance(jac[k], sigma))
+    return acc / len(idx)
+
+
+def sensor_white_noise(w_segments: Sequence[np.ndarray], dt: float) -> np.ndarray:
+    """Per-axis white-noise variance (3, 6) (N^2, (N·m)^2) of the wrenches (segments (N_s, 3, 6)), in the
+    sensor's own space, where the noise is white and stationary: :func:`robust_white_noise_variance`
+    (autocovariance least squares on the first differences) of every axis."""
+    win = int(round(WHITE_WINDOW_S / dt))
+    return np.array([[robust_white_noise_variance([w[:, i, a] for w in w_segments], win) for a in range(6)]
+                     for i in range(w_segments[0].shape[1])])
+
+
+def _windows(arrays: Sequence[np.ndarray], length: int) -> np.ndarray:
+    """Consecutive windows of ``length`` samples of every segment, stacked (M, length, ...)."""
+    out = [a[i:i + length] for a in arrays for i in range(0, a.shape[0] - length + 1, length)]
+    return np.stack(out)
+
+
+def block_log_likelihood(zw: np.ndarray, Aw: np.ndarray, sig2: np.ndarray, q: np.ndarray, dt: float,
+                         burn: int = ML_BURN) -> float:
+    """Gaussian log-likelihood of the innovations (prediction-error decomposition) of one sensor block of
+    the per_cuff filter with the state-dependent R_k = A_k^T diag(sig2) A_k, over windows filtered in
+    parallel: ``zw`` (M, L, n) contributions, ``Aw`` (M, L, 6, n) the block's Jacobian columns, ``sig2``
+    (6,) per-axis noise variance, ``q`` (n,) process noise intensity. Each window starts at x̂ = z[0],
+    P = Δt Q + R_0; the first ``burn`` innovations of a window are left out."""
+    M, L, n = zw.shape
+    Qd = dt * np.asarray(q, dtype=float)
+    sd = np.sqrt(np.asarray(sig2, dtype=float))
+    eye = np.eye(n)
+    x = zw[:, 0].copy()
+    B0 = Aw[:, 0] * sd[None, :, None]
+    P = np.swapaxes(B0, 1, 2) @ B0 + np.diag(Qd)
+    ll = 0.0
+    for k in range(1, L):
+        Pp = P + np.diag(Qd)
+        Bk = Aw[:, k] * sd[None, :, None]
+        R = np.swapaxes(Bk, 1, 2) @ Bk
+        S = Pp + R
+        Sinv = np.linalg.inv(S)
+        e = zw[:, k] - x
+        if k >= burn:
+            _sign, logdet = np.linalg.slogdet(S)
+            ll -= 0.5 * float(np.sum(logdet) + np.einsum("mi,mij,mj->", e, Sinv, e))
+        K = Pp @ Sinv
+        x = x + np.einsum("mij,mj->mi", K, e)
+        IK = eye - K
+        P = IK @ Pp @ np.swapaxes(IK, 1, 2) + K @ R @ np.swapaxes(K, 1, 2)
+    return ll
+
+
+def _ml_block(zw: np.ndarray, Aw: np.ndarray, sig2_0: np.ndarray, q0: np.ndarray, dt: float
+              ) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Maximum likelihood of one block over three log-scales (force axes, torque axes, q) from
+    (``sig2_0`` (6,), ``q0`` (n,)); Nelder-Mead from 0, deterministic. Returns (sig2, q, ll0, ll)."""
+    from scipy.optimize import minimize
+
+    def unpack(th: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        th = np.clip(th, -ML_BOUND, ML_BOUND)
+        s = sig2_0 * np.exp(np.r_[np.full(3, th[0]), np.full(3, th[1])])
+        return s, q0 * math.exp(th[2])
+
+    def nll(th: np.ndarray) -> float:
+        s, qq = unpack(th)
+        return -block_log_likelihood(zw, Aw, s, qq, dt)
+
+    ll0 = -nll(np.zeros(3))
+    res = minimize(nll, np.zeros(3), method="Nelder-Mead",
+                   options={"maxfev": ML_MAXFEV, "xatol": 0.01, "fatol": 0.05, "initial_simplex":
+                            np.array([[0.0, 0.0, 0.0], [0.3, 0.0, 0.0], [0.0, 0.3, 0.0], [0.0, 0.0, 0.3]])})
+    th = res.x if -res.fun >= ll0 else np.zeros(3)
+    s, qq = unpack(th)
+    return s, qq, ll0, max(-float(res.fun), ll0)
+
+
+def check_filter_core(z_segments: Sequence[np.ndarray], jac_segments: Sequence[np.ndarray],
+                      make_filter: Any, model: str = "per_cuff") -> FilterCheck:
+    """The filter check of :func:`check_filter` for a time-varying filter (per_cuff with r_model "sensor",
+    or the wrench model with adaptive Q), run on the estimator's own core: ``make_filter()`` returns a
+    :class:`services.estimator.core.KalmanEstimator` (the live filter), stepped sample by sample with
+    the Jacobians of every sample; its one-step-ahead innovation e_k and covariance S_k (computed before
+    e_k is seen) give the NIS e_k^T S_k^-1 e_k over 1 s windows and the whitened S_k^-1/2 e_k for the
+    autocorrelation. ``z_segments``: (N_s, 15) contributions (per_cuff) or (N_s, 18) wrenches (wrench)."""
+    from services.estimator.core import MEAS_INDEX
+
+    p_ch = N_WRENCH if model == "wrench" else N_MEAS
+    win = max(1, int(round(NIS_WINDOW_S / dt_of(make_filter))))
+    dof = p_ch * win
+    lo, hi = 2.0 * gammaincinv(dof / 2.0, 0.025), 2.0 * gammaincinv(dof / 2.0, 0.975)
+    lo1, hi1 = 2.0 * gammaincinv(win / 2.0, 0.025), 2.0 * gammaincinv(win / 2.0, 0.975)
+    nis_w: list[float] = []
+    act_w: list[float] = []
+    nis_all, inside_ch, total_ch, inside_ac, total_ac, max_ac = [], 0, 0, 0, 0, 0.0
+    cross, n_cross = np.zeros((p_ch, p_ch)), 0
+    for z, jac in zip(z_segments, jac_segments, strict=True):
+        kf = make_filter()
+        N = z.shape[0]
+        u = np.empty((N, p_ch))
+        en = np.empty((N, p_ch))
+        nis = np.empty(N)
+        c = kf.input_buffer
+        kf.reset(z[0])
+        flat = c.reshape(-1)
+        for k in range(N):
+            if model == "wrench":
+                flat[:] = z[k]
+            else:
+                flat[MEAS_INDEX] = z[k]
+            kf.step_buffer(jac[k])
+            y = kf.innovation
+            S = kf.innovation_cov
+            w = np.linalg.solve(np.linalg.cholesky(S), y)
+            u[k], nis[k] = w, float(w @ w)
+            en[k] = y / np.sqrt(np.diag(S))
+        u, nis, en = u[BURN_SAMPLES:], nis[BURN_SAMPLES:], en[BURN_SAMPLES:]
+        if u.shape[0] < win:
+            continue
+        nis_all.append(nis)
+        nw = u.shape[0] // win
+        nis_w.extend(nis[: nw * win].reshape(nw, win).sum(axis=1).tolist())
+        act = np.abs(np.diff(z[BURN_SAMPLES - 1:], axis=0)).sum(axis=1)
+        act_w.extend(act[: nw * win].reshape(nw, win).mean(axis=1).tolist())
+        ch = (en[: nw * win] ** 2).reshape(nw, win, p_ch).sum(axis=1)
+        inside_ch += int(np.sum((ch >= lo1) & (ch <= hi1)))
+        total_ch += ch.size
+        cross += en.T @ en
+        n_cross += en.shape[0]
+        uu = u - u.mean(axis=0)
+        n = uu.shape[0]
+        if n > 4 * WHITENESS_LAGS:
+            var = (uu * uu).sum(axis=0)
+            band = 1.96 / np.sqrt(n)
+            for j in range(1, WHITENESS_LAGS + 1):
+                rho = (uu[j:] * uu[:-j]).sum(axis=0) / np.where(var > 0, var, 1.0)
+                inside_ac += int(np.sum(np.abs(rho) <= band))
+                total_ac += rho.size
+                max_ac = max(max_ac, float(np.max(np.abs(rho))))
+    nw_a = np.array(nis_w)
+    mean = float(np.concatenate(nis_all).mean() / p_ch) if nis_all else float("nan")
+    rest = moving = max_cc = float("nan")
+    if nw_a.size >= 3:
+        order = np.argsort(np.array(act_w), kind="stable")
+        third = nw_a.size // 3
+        rest, moving = float(nw_a[order[:third]].mean() / dof), float(nw_a[order[-third:]].mean() / dof)
+    if n_cross:
+        cc = cross / n_cross
+        d = np.sqrt(np.diag(cc))
+        cc = cc / np.outer(d, d)
+        max_cc = float(np.max(np.abs(cc - np.diag(np.diag(cc)))))
+    # the NIS uses the full S_k: its ceiling is chi-square's own 95 % (no cross-correlation left out)
+    return FilterCheck(float(np.mean((nw_a >= lo) & (nw_a <= hi))) if nw_a.size else float("nan"), mean,
+                       int(nw_a.size), inside_ac / total_ac if total_ac else float("nan"), max_ac,
+                       inside_ch / total_ch if total_ch else float("nan"), max_cc, rest, moving, 0.95)
+
+
+def dt_of(make_filter: Any) -> float:
+    """Δt (s) of the filters ``make_filter`` makes."""
+    return float(make_filter().dt)
+
+
+def tune_sensor(z_segments: Sequence[np.ndarray], w_segments: Sequence[np.ndarray],
+                jac_segments: Sequence[np.ndarray], dt: float, q0: np.ndarray, r0: np.ndarray, *,
+                compare_diagonal: bool = True, ml: bool = False) -> SensorTuning:
+    """Identify per_cuff's q (15) and the per-axis sensor noise Σ_s (3 x 6) of r_model "sensor" from
+    contiguous segments of z̄ (N_s, 15) N·m, the wrenches (N_s, 3, 6) and the sensor Jacobians
+    (N_s, 3, 6, 7) of the same samples, ``dt`` s apart. ``q0`` (15) / ``r0`` (15): the current
+    (diagonal-R) values, the "before" of the report.
+
+    1. Σ_s: the white part of every wrench axis in sensor space (:func:`sensor_white_noise`).
+    2. q: each channel's lag-0 consistency (:func:`consistent_q`) at the mean mapped noise.
+    3. ``ml=True`` only (a diagnostic, not the default: docs/tuning.md has why): maximum likelihood of
+       the innovations of the state-dependent filter (prediction-error decomposition: Schweppe 1965;
+       Mehra 1970; Shumway & Stoffer, Time Series Analysis, ch. 6), per sensor block (Q diagonal and
+       R_k block-diagonal with H = I15: the likelihood is the sum of the three blocks'), over three
+       log-scales per block (force axes, torque axes, q) around 1-2, Nelder-Mead, deterministic.
+       With the random-walk process model it moves Σ away from the injected noise (force +3..+23 %,
+       torque -20 %, mapped contributions up to +49 % on S1): the likelihood spends the noise on the
+       process model's misfit.
+    """
+    z_segments = _usable_segments(z_segments, dt)
+    min_len = int(round(MIN_SEGMENT_S / dt))
+    w_segments = [np.asarray(w, dtype=float) for w in w_segments if w.shape[0] >= min_len]
+    jac_segments = [np.asarray(j, dtype=float) for j in jac_segments if j.shape[0] >= min_len]
+    if len(w_segments) != len(z_segments) or len(jac_segments) != len(z_segments):
+        raise TuningError("r_model sensor: the wrench and Jacobian segments must match the contribution segments")
+    for z, w, j in zip(z_segments, w_segments, jac_segments, strict=True):
+        if w.shape != (z.shape[0], 3, 6) or j.shape != (z.shape[0], 3, 6, 7):
+            raise TuningError(f"r_model sensor: wrench (N, 3, 6) and Jacobians (N, 3, 6, 7) per sample, got "
+                              f"{w.shape} and {j.shape} for {z.shape[0]} samples")
+    n = sum(z.shape[0] for z in z_segments)
+    q0 = np.asarray(q0, dtype=float)
+    r0 = np.asarray(r0, dtype=float)
+    sig2_w = sensor_white_noise(w_segments, dt)
+    jac_all = np.concatenate(jac_segments)
+    r_map0 = mapped_noise(jac_all, np.sqrt(sig2_w))
+    q_init = np.array([consistent_q([z[:, i] for z in z_segments], float(r_map0[i]), dt) for i in range(N_MEAS)])
+    length = min(ML_WINDOW, min(z.shape[0] for z in z_segments))
+    sig2, q = sig2_w.copy(), q_init.copy()
+    ll0 = ll1 = 0.0
+    from services.estimator.core import MEAS_BLOCKS
+    for i, (a, b, nb) in enumerate(MEAS_BLOCKS if ml else ()):
+        zw = _windows([z[:, a:b] for z in z_segments], length)
+        Aw = _windows([j[:, i, :, :nb] for j in jac_segments], length)
+        sig2[i], q[a:b], l0, l1 = _ml_block(zw, Aw, sig2_w[i], q_init[a:b], dt)
+        ll0 += l0
+        ll1 += l1
+    q = np.maximum(q, Q_FLOOR_CUFF)
+    sigma = np.sqrt(sig2)
+    before = check_filter(z_segments, q0, r0, dt, "per_cuff")
+    from services.estimator.core import KalmanEstimator
+
+    def make() -> KalmanEstimator:
+        return KalmanEstimator(q, np.ones(3), np.ones(5), np.ones(7), dt, model="per_cuff", sensor_noise=sigma)
+
+    after = check_filter_core(z_segments, jac_segments, make)
+    after_diag = None
+    if compare_diagonal:
+        r_d = sensor_noise(z_segments, dt)
+        q_d = np.array([consistent_q([z[:, i] for z in z_segments], float(r_d[i]), dt) for i in range(N_MEAS)])
+        after_diag = check_filter(z_segments, q_d, r_d, dt, "per_cuff")
+    return SensorTuning(q, sigma, np.sqrt(sig2_w), mapped_noise(jac_all, sigma), before, after, after_diag,
+                        (ll0, ll1), n, len(z_segments), n * dt, dt, q0, r0)
+
+
+@dataclass(frozen=True)
+class WrenchTuning:
+    """Result of :func:`tune_wrench` (the wrench model: 18 decoupled wrench axes). Units: q N^2/s and
+    (N·m)^2/s (18, WRENCH_CHANNELS order), sigma the per-axis std (3, 6) N and N·m, r_mapped (15,)
+    (N·m)^2 = mean diag(J_s^T Σ_s J_s) over the usable poses (the noise seen in the contributions)."""
+
+    q: np.ndarray
+    sigma: np.ndarray
+    r_mapped: np.ndarray
+    before: FilterCheck
+    after: FilterCheck
+    n_samples: int
+    n_segments: int
+    duration_s: float
+    dt: float
+    q_before: np.ndarray
+    sigma_before: np.ndarray
+    model: str = "wrench"
+    #: the innovation-adaptive Q (τ s, lower, upper) the snippet enables and its filter check, or None
+    q_adapt: tuple[float, float, float] | None = None
+    after_adaptive: FilterCheck | None = None
+
+    def toml(self) -> str:
+        def fmt(a: np.ndarray) -> str:
+            return "[" + ", ".join(f"{float(x):.6g}" for x in a) + "]"
+        return ("[estimator.kalman]\n"
+                "# identified by `exo tune kalman --model wrench` (per-axis white-noise ALS of the wrenches, "
+                f"Odelson et al. 2006; q: lag-0 consistency) from {self.duration_s:.1f} s of data\n"
+                "model = \"wrench\"\n"
+                + "".join(f"q_wrench_{s} = {fmt(self.q[6 * i:6 * i + 6])}\n" for i, s in enumerate(SENSOR_REACH))
+                + "".join(f"sensor_noise_{s} = {fmt(self.sigma[i])}\n" for i, s in enumerate(SENSOR_REACH))
+                + ("" if self.q_adapt is None else
+                   f"q_adapt_tau_s = {self.q_adapt[0]:g}\nq_adapt_bounds = [{self.q_adapt[1]:g}, {self.q_adapt[2]:g}]\n"))
+
+
+def tune_wrench(w_segments: Sequence[np.ndarray], jac_segments: Sequence[np.ndarray], dt: float,
+                q0: np.ndarray, sigma0: np.ndarray, q_adapt: tuple[float, float, float] | None = None
+                ) -> WrenchTuning:
+    """Identify the wrench model's q (18) and sensor noise Σ_s (3 x 6 std) from contiguous segments of
+    the wrenches (N_s, 3, 6) (N, N·m) and the sensor Jacobians (N_s, 3, 6, 7) of the same samples.
+
+    With H = I18 and diagonal Q and R the model decouples into 18 scalar random-walk + white-noise
+    channels, one per wrench axis, where the sensor noise enters: σ_i^2 = the axis's white part
+    (:func:`sensor_white_noise`: ALS on the autocovariance of the first differences), q_i = the root
+    of the lag-0 ALS equation at the filter's own gain (:func:`consistent_q`). ``q0`` (18) /
+    ``sigma0`` (3, 6): the current values (the "before" of the report). ``q_adapt`` (τ s, lower,
+    upper): also check the filter with the innovation-adaptive Q on that q (the estimator core's own
+    recursion, :func:`check_filter_core`)."""
+    w_segments = [np.asarray(w, dtype=float) for w in w_segments]
+    for w in w_segments:
+        if w.ndim != 3 or w.shape[1:] != (3, 6):
+            raise TuningError(f"each segment of wrenches must have shape (N, 3, 6), got {w.shape}")
+    flat = _usable_segments([w.reshape(w.shape[0], N_WRENCH) for w in w_segments], dt, N_WRENCH)
+    min_len = int(round(MIN_SEGMENT_S / dt))
+    w_segments = [w for w in w_segments if w.shape[0] >= min_len]
+    jac_segments = [np.asarray(j, dtype=float) for j in jac_segments if j.shape[0] >= min_len]
+    n = sum(z.shape[0] for z in flat)
+    sig2 = sensor_white_noise(w_segments, dt)
+    r = sig2.ravel()
+    q = np.array([consistent_q([z[:, i] for z in flat], float(r[i]), dt) for i in range(N_WRENCH)])
+    q0 = np.asarray(q0, dtype=float)
+    sigma0 = np.asarray(sigma0, dtype=float)
+    before = check_filter(flat, q0, sigma0.ravel() ** 2, dt, "wrench")
+    after = check_filter(flat, q, r, dt, "wrench")
+    r_mapped = mapped_noise(np.concatenate(jac_segments), np.sqrt(sig2)) if jac_segments else np.full(N_MEAS, np.nan)
+    after_adaptive = None
+    if q_adapt is not None:
+        from services.estimator.core import KalmanEstimator
+
+        def make() -> KalmanEstimator:
+            return KalmanEstimator(q, r[:6], r[6:12], r[12:], dt, model="wrench", q_adapt=q_adapt)
+
+        if len(jac_segments) != len(flat):
+            raise TuningError("the wrench and Jacobian segments must match")
+        after_adaptive = check_filter_core(flat, jac_segments, make, "wrench")
+    return WrenchTuning(q, np.sqrt(sig2), r_mapped, before, after, n, len(flat), n * dt, dt, q0, sigma0,
+                        q_adapt=q_adapt, after_adaptive=after_adaptive)

@@ -1,6 +1,7 @@
 """``exo tune``: gains from data.
 
-    exo tune kalman REC.mcap [--model paper|per_cuff] [--arm right] [--out FILE.toml] [--json]
+    exo tune kalman REC.mcap [--model paper|per_cuff|wrench] [--r-model diagonal|sensor] [--q-adapt-tau S]
+                    [--ml] [--arm right] [--out FILE.toml] [--json]
     exo tune hyper [--subjects S1,S2] [--holdout S3] [--out FILE.toml] [--seed N] [--state FILE]
                    [--budget N] [--targets 2,5,7] [--settle S] [--repeats K] [--pd | --no-pd] [--json]
 
@@ -22,8 +23,18 @@ from rich.console import Console
 from rich.table import Table
 
 from exo_ul8.errors import ExoError
-from services.estimator.core import KALMAN_MODELS
-from services.tune.kalman import CHANNELS, NIS_GOAL, KalmanTuning
+from exo_ul8 import SENSORS
+from services.estimator.core import KALMAN_MODELS, R_MODELS
+from services.tune.kalman import (
+    AXES,
+    CHANNELS,
+    NIS_GOAL,
+    WRENCH_CHANNELS,
+    FilterCheck,
+    KalmanTuning,
+    SensorTuning,
+    WrenchTuning,
+)
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
@@ -31,8 +42,17 @@ def add_args(p: argparse.ArgumentParser) -> None:
     k = sub.add_parser("kalman", help="identify scheme B's Q and R from a recording (ALS)")
     k.add_argument("recording", help="an MCAP recording with exo/{arm}/sensors")
     k.add_argument("--model", choices=KALMAN_MODELS, default="paper",
-                   help="scheme B model to tune: paper (eq. 8-17, Q 7 + R 15) or per_cuff (Q 15 + R 15; "
-                        "beyond the paper, docs/tuning.md); default paper")
+                   help="scheme B model to tune: paper (eq. 8-17, Q 7 + R 15), per_cuff (Q 15 + R 15) or wrench "
+                        "(state = the sensors' wrenches, Q 18 + sensor noise 18); the last two are beyond the paper "
+                        "(docs/tuning.md); default paper")
+    k.add_argument("--r-model", choices=R_MODELS, default="diagonal",
+                   help="per_cuff: diagonal R (r_*) or sensor (R_k = J_s^T Σ_s J_s from the per-axis sensor noise)")
+    k.add_argument("--q-adapt-tau", type=float, default=0.0, metavar="S",
+                   help="wrench: also check (and write into the snippet) the innovation-adaptive Q with this "
+                        "window in s (Mohamed & Schwarz 1999); 0 = fixed Q (default)")
+    k.add_argument("--ml", action="store_true",
+                   help="per_cuff --r-model sensor: refine Σ_s and q by maximum likelihood of the innovations "
+                        "(a diagnostic, slow and biased by the random-walk model: docs/tuning.md)")
     k.add_argument("--arm", default=None, help="arm to tune (default: the first arm with sensor samples)")
     k.add_argument("--out", default=None, help="write the [estimator.kalman] TOML snippet here")
     k.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
@@ -105,28 +125,144 @@ def print_kalman(t: KalmanTuning, injected: np.ndarray | None, console: Console)
                           soft_wrap=True)
 
 
+def _check_row(tab: Table, name: str, c: FilterCheck) -> None:
+    tab.add_row(name, f"{c.nis_inside:.3f} of {c.n_windows}", f"{c.nis_mean_per_dof:.4g}",
+                f"{c.nis_rest:.3f} / {c.nis_moving:.3f}", f"{c.nis_inside_channel:.3f}",
+                f"{c.max_abs_cross_corr:.2f}", f"{c.nis_ceiling:.3f}", f"{c.white_inside:.3f}",
+                f"{c.max_abs_autocorr:.3f}")
+
+
+def _check_table(title: str, rows: list[tuple[str, FilterCheck]]) -> Table:
+    tc = Table(title=title)
+    for c in ("", "NIS windows inside 95 %", "mean NIS / dof", "rest / moving", "per-channel NIS inside",
+              "max |cross-corr|", "ceiling of cross-corr", "autocorr inside 95 %", "max |autocorr|"):
+        tc.add_column(c, justify="right")
+    for name, c in rows:
+        _check_row(tc, name, c)
+    return tc
+
+
+def print_sensor_space(t: SensorTuning | WrenchTuning, injected: np.ndarray | None,
+                       injected_sigma: np.ndarray | None, console: Console) -> None:
+    """The recovered sensor noise per axis, mapped to the 15 contributions, q and the filter checks."""
+    sig0 = t.sigma_before if isinstance(t, WrenchTuning) else None
+    ts = Table(title="sensor noise std per axis (N, N·m), identified in sensor space")
+    for col in ("sensor.axis", *(("before",) if sig0 is not None else ()), "tuned",
+                *(("injected", "tuned/inj") if injected_sigma is not None else ())):
+        ts.add_column(col, justify="right")
+    for i, s in enumerate(SENSORS):
+        for a, ax in enumerate(AXES):
+            row = [f"{s}.{ax}", *((f"{sig0[i, a]:.6g}",) if sig0 is not None else ()), f"{t.sigma[i, a]:.6g}"]
+            if injected_sigma is not None:
+                row += [f"{injected_sigma[i, a]:.6g}", f"{t.sigma[i, a] / injected_sigma[i, a]:.3f}"]
+            ts.add_row(*row)
+    console.print(ts)
+    tm = Table(title="that noise in the 15 contributions, mean diag(J_s^T Σ_s J_s) over the poses, (N·m)^2")
+    for col in ("channel", "tuned", *(("injected", "tuned/inj") if injected is not None else ())):
+        tm.add_column(col, justify="right")
+    for i, ch in enumerate(CHANNELS):
+        row = [ch, f"{t.r_mapped[i]:.6g}"]
+        if injected is not None:
+            row += [f"{injected[i]:.6g}", f"{t.r_mapped[i] / injected[i]:.3f}"]
+        tm.add_row(*row)
+    console.print(tm)
+    names = WRENCH_CHANNELS if isinstance(t, WrenchTuning) else CHANNELS
+    tq = Table(title=f"scheme B ({t.model}) process noise q, (N·m)^2/s (wrench: N^2/s force axes)")
+    for col in ("channel", "q before", "q tuned"):
+        tq.add_column(col, justify="right")
+    for j, name in enumerate(names):
+        tq.add_row(name, f"{t.q_before[j]:.6g}", f"{t.q[j]:.6g}")
+    console.print(tq)
+    rows = [("before", t.before), ("after", t.after)]
+    if isinstance(t, SensorTuning) and t.after_diagonal is not None:
+        rows.append(("per_cuff diagonal R, tuned", t.after_diagonal))
+    if isinstance(t, WrenchTuning) and t.after_adaptive is not None and t.q_adapt is not None:
+        rows.append((f"after, adaptive Q (τ {t.q_adapt[0]:g} s)", t.after_adaptive))
+    console.print(_check_table(f"filter check ({t.model}) on {t.duration_s:.1f} s ({t.n_segments} segments), "
+                               "1 s windows", rows))
+    best = rows[-1][1]
+    if best.nis_inside < NIS_GOAL:
+        console.print(f"NIS inside its 95 % bounds in {best.nis_inside:.0%} of the 1 s windows (goal >= {NIS_GOAL:.0%}); "
+                      f"per channel {best.nis_inside_channel:.0%}, rest / moving NIS per dof {best.nis_rest:.2f} / "
+                      f"{best.nis_moving:.2f}: the person's force is not a random walk of one constant q "
+                      "(docs/tuning.md)", soft_wrap=True)
+
+
+def sensor_space_dict(t: SensorTuning | WrenchTuning, injected: np.ndarray | None,
+                      injected_sigma: np.ndarray | None) -> dict:
+    d: dict = {"model": t.model, "q": t.q.tolist(), "q_before": t.q_before.tolist(),
+               "sensor_noise": {s: t.sigma[i].tolist() for i, s in enumerate(SENSORS)},
+               "r_mapped": t.r_mapped.tolist(), "before": t.before.__dict__, "after": t.after.__dict__,
+               "n_samples": t.n_samples, "n_segments": t.n_segments, "duration_s": t.duration_s}
+    if isinstance(t, SensorTuning):
+        d["r_model"] = "sensor"
+        d["sensor_noise_white"] = {s: t.sigma_white[i].tolist() for i, s in enumerate(SENSORS)}
+        d["log_likelihood"] = list(t.log_likelihood)
+        d["after_diagonal"] = None if t.after_diagonal is None else t.after_diagonal.__dict__
+    else:
+        d["q_adapt"] = None if t.q_adapt is None else list(t.q_adapt)
+        d["after_adaptive"] = None if t.after_adaptive is None else t.after_adaptive.__dict__
+    best = d.get("after_adaptive") or d["after"]
+    d["model_fits"] = bool(best["nis_inside"] >= NIS_GOAL)
+    if injected is not None:
+        d["r_injected"] = injected.tolist()
+        d["r_mapped_over_injected"] = (t.r_mapped / injected).tolist()
+    if injected_sigma is not None:
+        d["sensor_noise_injected"] = {s: injected_sigma[i].tolist() for i, s in enumerate(SENSORS)}
+        d["sensor_noise_over_injected"] = (t.sigma / injected_sigma).tolist()
+    return d
+
+
 def run_kalman(args: argparse.Namespace) -> int:
-    from services.tune.kalman import tune_kalman, tune_per_cuff
+    from services.tune.kalman import tune_kalman, tune_per_cuff, tune_sensor, tune_wrench
     from services.tune.recording import contributions
 
     console = Console(stderr=True, width=120)
     t0 = time.monotonic()
     try:
+        if args.r_model == "sensor" and args.model != "per_cuff":
+            raise ExoError("--r-model sensor is for --model per_cuff (the wrench model's R is the sensor noise "
+                           "itself; the paper model's r holds the cuffs' disagreement too)")
+        if args.q_adapt_tau < 0.0 or (args.q_adapt_tau > 0.0 and args.model != "wrench"):
+            raise ExoError(f"--q-adapt-tau {args.q_adapt_tau:g}: a window > 0 s, for --model wrench only")
         c = contributions(args.recording, args.arm)
         cfg = c.cfg
-        r0 = np.concatenate([cfg[f"estimator.kalman.r_{s}"] for s in ("upper", "forearm", "handle")])
+        r0 = np.concatenate([cfg[f"estimator.kalman.r_{s}"] for s in SENSORS])
+        t: KalmanTuning | SensorTuning | WrenchTuning
         if args.model == "paper":
             t = tune_kalman(c.segments(), c.dt, cfg["estimator.kalman.q"], r0)
+        elif args.model == "wrench":
+            sl = c.slices()
+            assert c.wrench is not None and c.jac is not None
+            q0 = np.concatenate([cfg[f"estimator.kalman.q_wrench_{s}"] for s in SENSORS])
+            sig0 = np.stack([cfg[f"estimator.kalman.sensor_noise_{s}"] for s in SENSORS])
+            adapt = None
+            if args.q_adapt_tau > 0.0:
+                lo, hi = (float(v) for v in cfg["estimator.kalman.q_adapt_bounds"])
+                adapt = (float(args.q_adapt_tau), lo, hi)
+            t = tune_wrench([c.wrench[s] for s in sl], [c.jac[s] for s in sl], c.dt, q0, sig0, adapt)
         else:
-            q0 = np.concatenate([cfg[f"estimator.kalman.q_{s}"] for s in ("upper", "forearm", "handle")])
-            t = tune_per_cuff(c.segments(), c.dt, q0, r0)
+            q0 = np.concatenate([cfg[f"estimator.kalman.q_{s}"] for s in SENSORS])
+            if args.r_model == "sensor":
+                sl = c.slices()
+                assert c.wrench is not None and c.jac is not None
+                t = tune_sensor([c.z[s] for s in sl], [c.wrench[s] for s in sl], [c.jac[s] for s in sl], c.dt,
+                                q0, r0, ml=args.ml)
+            else:
+                t = tune_per_cuff(c.segments(), c.dt, q0, r0)
     except ExoError as e:
         console.print(f"[red]exo tune kalman:[/] {e}", soft_wrap=True)
         return 2
-    if args.json:
-        print(json.dumps(kalman_dict(t, c.injected), indent=1))
+    if isinstance(t, KalmanTuning):
+        if args.json:
+            print(json.dumps(kalman_dict(t, c.injected), indent=1))
+        else:
+            print_kalman(t, c.injected, console)
+            print(t.toml())
+    elif args.json:
+        print(json.dumps(sensor_space_dict(t, c.injected, c.injected_sigma), indent=1))
     else:
-        print_kalman(t, c.injected, console)
+        print_sensor_space(t, c.injected, c.injected_sigma, console)
         print(t.toml())
     if args.out:
         Path(args.out).write_text(t.toml())

@@ -31,9 +31,19 @@ class Contributions:
     dt: float
     injected: np.ndarray | None
     z_true: np.ndarray | None = None
+    #: the wrenches (N, 3, 6) N, N·m per sensor (SENSORS order) and the sensor Jacobians (N, 3, 6, 7) at
+    #: every sample's pose (the inputs of r_model sensor's R_k = J_s^T Σ_s J_s)
+    wrench: np.ndarray | None = None
+    jac: np.ndarray | None = None
+    #: the simulator's injected white sensor noise, std per axis (3, 6) (N, N·m), when simulated
+    injected_sigma: np.ndarray | None = None
+
+    def slices(self) -> list[slice]:
+        """The contiguous usable runs of at least MIN_SEGMENT_S."""
+        return segments_of(self.usable, int(round(MIN_SEGMENT_S / self.dt)))
 
     def segments(self) -> list[np.ndarray]:
-        return [self.z[s] for s in segments_of(self.usable, int(round(MIN_SEGMENT_S / self.dt)))]
+        return [self.z[s] for s in self.slices()]
 
 
 def _recorded_config(trial: Any, arm: str) -> ArmConfig:
@@ -44,6 +54,15 @@ def _recorded_config(trial: Any, arm: str) -> ArmConfig:
         return parse_config(raw, f"{trial.path} config/{arm}").arm(arm)
     except ConfigError:
         return load_config().arm(arm)
+
+
+def injected_sigma(sensor_noise_n: float) -> np.ndarray:
+    """The simulator's white sensor noise std per axis (3, 6) (N, N·m): force std ``sim.sensor_noise``,
+    torque std 0.05 m x that (exo_sim.arm), the same for the three sensors."""
+    from exo_sim.arm import TORQUE_NOISE_ARM_M
+
+    row = sensor_noise_n * np.array([1.0, 1.0, 1.0] + [TORQUE_NOISE_ARM_M] * 3)
+    return np.tile(row, (len(SENSORS), 1))
 
 
 def injected_noise(model: ArmModel, q: np.ndarray, sensor_noise_n: float) -> np.ndarray:
@@ -101,12 +120,17 @@ def contributions(path: str | Path, arm: str | None = None) -> Contributions:
     usable_c[gap] = False
     z = np.zeros((n, N_MEAS))
     C = np.zeros((len(SENSORS), 7))
+    wrench = np.stack([np.asarray(S.wrench[s], dtype=float) for s in SENSORS], axis=1)  # (N, 3, 6)
+    jac = np.zeros((n, len(SENSORS), 6, 7))
     for k in range(n):
         J = model.sensor_jacobians(S.q[k])
         for i, s in enumerate(SENSORS):
+            jac[k, i] = J[s]
             np.dot(S.wrench[s][k], J[s], out=C[i])
         z[k] = C.ravel()[MEAS_INDEX]
-    injected = None
+    injected = sig = None
     if cfg["sensor_io.backend"] == "sim":
         injected = injected_noise(model, S.q[usable], float(cfg["sim.sensor_noise"]))
-    return Contributions(arm, z, usable_c, int(held.sum()), int(flagged.sum()), cfg, cfg.dt, injected)
+        sig = injected_sigma(float(cfg["sim.sensor_noise"]))
+    return Contributions(arm, z, usable_c, int(held.sum()), int(flagged.sum()), cfg, cfg.dt, injected,
+                         wrench=wrench, jac=jac, injected_sigma=sig)

@@ -104,7 +104,7 @@ def test_per_cuff_errors_name_the_key():
         cfg.with_changes({"estimator.kalman.q_handle": [1.0] * 6})
     with pytest.raises(ConfigError, match="estimator.kalman.q_upper"):
         cfg.with_changes({"estimator.kalman.q_upper": [0.0] * 3})
-    assert KALMAN_MODELS == ("paper", "per_cuff") and cfg["estimator.kalman.model"] == "paper"
+    assert KALMAN_MODELS == ("paper", "per_cuff", "wrench") and cfg["estimator.kalman.model"] == "paper"
 
 
 def _sample(rng, k):
