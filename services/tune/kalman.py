@@ -727,7 +727,8 @@ class WrenchTuning:
                 + "".join(f"q_wrench_{s} = {fmt(self.q[6 * i:6 * i + 6])}\n" for i, s in enumerate(SENSOR_REACH))
                 + "".join(f"sensor_noise_{s} = {fmt(self.sigma[i])}\n" for i, s in enumerate(SENSOR_REACH))
                 + ("" if self.q_adapt is None else
-                   f"q_adapt_tau_s = {self.q_adapt[0]:g}\nq_adapt_bounds = [{self.q_adapt[1]:g}, {self.q_adapt[2]:g}]\n"))
+                   f"q_adapt_tau_s = {self.q_adapt[0]:g}\n"
+                   f"q_adapt_bounds = [{self.q_adapt[1]:g}, {self.q_adapt[2]:g}]\n"))
 
 
 def tune_wrench(w_segments: Sequence[np.ndarray], jac_segments: Sequence[np.ndarray], dt: float,

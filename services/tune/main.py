@@ -22,8 +22,8 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from exo_ul8.errors import ExoError
 from exo_ul8 import SENSORS
+from exo_ul8.errors import ExoError
 from services.estimator.core import KALMAN_MODELS, R_MODELS
 from services.tune.kalman import (
     AXES,
@@ -182,7 +182,8 @@ def print_sensor_space(t: SensorTuning | WrenchTuning, injected: np.ndarray | No
                                "1 s windows", rows))
     best = rows[-1][1]
     if best.nis_inside < NIS_GOAL:
-        console.print(f"NIS inside its 95 % bounds in {best.nis_inside:.0%} of the 1 s windows (goal >= {NIS_GOAL:.0%}); "
+        console.print(f"NIS inside its 95 % bounds in {best.nis_inside:.0%} of the 1 s windows "
+                      f"(goal >= {NIS_GOAL:.0%}); "
                       f"per channel {best.nis_inside_channel:.0%}, rest / moving NIS per dof {best.nis_rest:.2f} / "
                       f"{best.nis_moving:.2f}: the person's force is not a random walk of one constant q "
                       "(docs/tuning.md)", soft_wrap=True)

@@ -30,6 +30,7 @@ class Contributions:
     cfg: ArmConfig
     dt: float
     injected: np.ndarray | None
+    #: the simulation's true joint torques Γ (N, 7) N·m at every sample (NaN where none), when recorded
     z_true: np.ndarray | None = None
     #: the wrenches (N, 3, 6) N, N·m per sensor (SENSORS order) and the sensor Jacobians (N, 3, 6, 7) at
     #: every sample's pose (the inputs of r_model sensor's R_k = J_s^T Σ_s J_s)
@@ -37,6 +38,8 @@ class Contributions:
     jac: np.ndarray | None = None
     #: the simulator's injected white sensor noise, std per axis (3, 6) (N, N·m), when simulated
     injected_sigma: np.ndarray | None = None
+    #: the recording's sensor samples (exo_analysis.trial.SensorSeries), for re-running the estimator core
+    samples: Any = None
 
     def slices(self) -> list[slice]:
         """The contiguous usable runs of at least MIN_SEGMENT_S."""
@@ -128,9 +131,16 @@ def contributions(path: str | Path, arm: str | None = None) -> Contributions:
             jac[k, i] = J[s]
             np.dot(S.wrench[s][k], J[s], out=C[i])
         z[k] = C.ravel()[MEAS_INDEX]
+    z_true = None
+    tr = trial.truth.get(arm) if hasattr(trial, "truth") else None
+    if tr is not None and len(tr.t_ns):
+        order = np.argsort(tr.t_ns, kind="stable")
+        tt, tg = tr.t_ns[order], tr.gamma[order]
+        i = np.clip(np.searchsorted(tt, S.t_ns), 0, len(tt) - 1)
+        z_true = np.where((tt[i] == S.t_ns)[:, None], tg[i], np.nan)  # (N, 7) N·m, NaN where no truth
     injected = sig = None
     if cfg["sensor_io.backend"] == "sim":
         injected = injected_noise(model, S.q[usable], float(cfg["sim.sensor_noise"]))
         sig = injected_sigma(float(cfg["sim.sensor_noise"]))
-    return Contributions(arm, z, usable_c, int(held.sum()), int(flagged.sum()), cfg, cfg.dt, injected,
-                         wrench=wrench, jac=jac, injected_sigma=sig)
+    return Contributions(arm, z, usable_c, int(held.sum()), int(flagged.sum()), cfg, cfg.dt, injected, z_true,
+                         wrench=wrench, jac=jac, injected_sigma=sig, samples=S)

@@ -238,3 +238,84 @@ def test_cli_rejects_an_unknown_model(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         exo_main(["tune", "kalman", str(rec), "--model", "cuffs"])
     assert e.value.code == 2 and "per_cuff" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ sensor-space noise (wrench model, r_model sensor)
+def _poses_and_jacobians(n: int) -> np.ndarray:
+    """(n, 3, 6, 7) sensor Jacobians along a slow reach around the start posture (the model's, at 40 poses
+    held 1/40 of the time each: the Jacobians vary with the pose as in a trial)."""
+    from exo_ul8.model import ArmModel
+
+    model = ArmModel.load("right")
+    q0 = start_posture("right")
+    poses = [q0 + 0.15 * np.sin(0.3 * k + np.arange(7)) for k in range(40)]
+    Js = np.array([[model.sensor_jacobians(q)[s] for s in SENSORS] for q in poses])
+    return Js[np.minimum(np.arange(n) * 40 // n, 39)]
+
+
+def _smooth_wrenches(rng: np.random.Generator, n: int, sigma: np.ndarray) -> np.ndarray:
+    t = np.arange(n) * DT
+    amp = np.array([2.0, -1.0, 3.0, 0.1, 0.05, -0.1])
+    smooth = np.stack([amp * np.sin(2 * np.pi * (0.3 + 0.1 * i) * t[:, None] + i + np.arange(6)) for i in range(3)],
+                      axis=1)
+    return smooth + sigma[None] * rng.standard_normal((n, 3, 6))
+
+
+def test_wrench_tuning_recovers_a_known_sensor_noise_per_axis_and_through_jt():
+    from services.tune.kalman import mapped_noise, tune_wrench
+
+    rng = np.random.default_rng(21)
+    sigma = np.array([[0.1, 0.2, 0.15, 0.01, 0.005, 0.008], [0.3, 0.1, 0.2, 0.02, 0.01, 0.004],
+                      [0.15, 0.15, 0.4, 0.006, 0.012, 0.009]])
+    n = 2400
+    w, jac = _smooth_wrenches(rng, n, sigma), _poses_and_jacobians(n)
+    t = tune_wrench([w], [jac], DT, np.full(18, 100.0), np.full((3, 6), 0.15))
+    assert np.all(np.abs(t.sigma / sigma - 1) < 0.1), t.sigma / sigma
+    truth = mapped_noise(jac, sigma)
+    assert np.all(np.abs(t.r_mapped / truth - 1) < 0.2), t.r_mapped / truth
+    assert t.after.nis_mean_per_dof == pytest.approx(1.0, abs=0.1)
+    assert "model = \"wrench\"" in t.toml() and "sensor_noise_handle = [" in t.toml()
+    t2 = tune_wrench([w.copy()], [jac], DT, np.full(18, 100.0), np.full((3, 6), 0.15))
+    assert t2.toml() == t.toml()  # deterministic
+
+
+def test_cli_wrench_recovers_the_injected_noise(tmp_path, capsys):
+    import tomllib
+
+    from exo_ul8.config import parse_config
+
+    rec = tmp_path / "rec.mcap"
+    _recording(rec, 21.0)
+    out_toml = tmp_path / "w.toml"
+    rc, out, err = _run(capsys, str(rec), "--model", "wrench", "--q-adapt-tau", "0.5", "--json", "--out",
+                        str(out_toml))
+    assert rc == 0, err
+    d = json.loads(out)
+    assert np.all(np.abs(np.array(d["sensor_noise_over_injected"]) - 1) < 0.25), d["sensor_noise_over_injected"]
+    assert np.all(np.abs(np.array(d["r_mapped_over_injected"]) - 1) < 0.25), d["r_mapped_over_injected"]
+    assert d["after_adaptive"]["n_windows"] > 0 and d["q_adapt"] == [0.5, 0.1, 10.0]
+    cfg = parse_config(tomllib.loads(out_toml.read_text()), str(out_toml)).arm("right")
+    assert cfg["estimator.kalman.model"] == "wrench" and cfg["estimator.kalman.q_adapt_tau_s"] == 0.5
+
+
+def test_cli_per_cuff_sensor_r_writes_a_loadable_snippet(tmp_path, capsys):
+    import tomllib
+
+    from exo_ul8.config import parse_config
+
+    rec = tmp_path / "rec.mcap"
+    _recording(rec, 21.0)
+    rc, out, err = _run(capsys, str(rec), "--model", "per_cuff", "--r-model", "sensor")
+    assert rc == 0, err
+    assert "tuned/inj" in err and 'r_model = "sensor"' in out
+    cfg = parse_config(tomllib.loads(out[out.index("[estimator.kalman]"):]), "stdout").arm("right")
+    assert cfg["estimator.kalman.r_model"] == "sensor"
+
+
+def test_cli_sensor_options_need_their_model(tmp_path, capsys):
+    rec = tmp_path / "rec.mcap"
+    _recording(rec, 1.0)
+    rc, _out, err = _run(capsys, str(rec), "--r-model", "sensor")
+    assert rc == 2 and "--model per_cuff" in err
+    rc, _out, err = _run(capsys, str(rec), "--model", "per_cuff", "--q-adapt-tau", "0.5")
+    assert rc == 2 and "--model wrench" in err
