@@ -101,7 +101,8 @@ def main(argv: list[str] | None = None) -> int:
             chk = nis_check(cfg, c)
             rows.append((subject, name, rms, chk))
             out["runs"].append({"subject": subject, "recording": rec, "variant": name, "rms_nm": rms.tolist(),
-                                "check": chk.__dict__, "changes": {k: np.asarray(v).tolist() for k, v in changes.items()}})
+                                "check": chk.__dict__,
+                                "changes": {k: np.asarray(v).tolist() for k, v in changes.items()}})
             print(f"{subject} {name}: done", file=sys.stderr, flush=True)
     print("| subject | scheme B | " + " | ".join(f"j{j + 1}" for j in range(7)) +
           " | mean | NIS windows inside | rest / moving | per-channel inside | autocorr inside |")

@@ -1,10 +1,10 @@
 """Scheme B's torque-estimate error against the simulated ground truth: the paper model with the
-shipped covariances (the baseline), the per_cuff model with the shipped covariances, and the per_cuff
-model with the covariances of an ``exo tune kalman --model per_cuff`` snippet, each in the in-process
+shipped covariances (the baseline), the per_cuff model with the shipped covariances, and every
+``exo tune kalman`` snippet given (any model: per_cuff, wrench, ...), each in the in-process
 closed loop (``exo_sim.offline.run_offline``: simulated arm and person, the estimator and reference
 cores, no Zenoh) on the same subjects, seed and targets.
 
-    .venv/bin/python bench/kalman_truth.py --tuned TUNED.toml [--subjects S1,S2,S3] [--seed 2]
+    .venv/bin/python bench/kalman_truth.py --tuned [NAME=]TUNED.toml [--tuned ...] [--subjects S1,S2,S3] [--seed 2]
         [--targets 8] [--out bench/results/kalman_truth.json]
 
 Prints the RMS of Γ̂ - Γ per joint (N·m, armed cycles) and the mean power exchange per cycle and
@@ -32,19 +32,24 @@ from exo_ul8.config import load_config  # noqa: E402
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--tuned", required=True, help="TOML snippet with [estimator.kalman] (model per_cuff)")
+    p.add_argument("--tuned", required=True, action="append",
+                   help="TOML snippet with [estimator.kalman] (any model); NAME=PATH names the variant (default "
+                        "'<model> tuned'); repeatable; {subject} in PATH is replaced by the subject")
     p.add_argument("--subjects", default="S1,S2,S3")
     p.add_argument("--seed", type=int, default=2, help="sim.seed of the runs (the tuning recording's was 1)")
     p.add_argument("--targets", type=int, default=8, help="the first N targets")
     p.add_argument("--out", default=str(ROOT / "bench" / "results" / "kalman_truth.json"))
     a = p.parse_args(argv)
-    tuned = tomllib.loads(Path(a.tuned).read_text())["estimator"]["kalman"]
     base = load_config().arm("right")
-    variants = {"paper shipped": {"estimator.kalman.model": "paper"},
-                "per_cuff shipped": {"estimator.kalman.model": "per_cuff"},
-                "per_cuff tuned": {f"estimator.kalman.{k}": v for k, v in tuned.items()}}
-    rows, out = [], {"seed": a.seed, "targets": a.targets, "tuned": tuned, "runs": []}
+    rows, out = [], {"seed": a.seed, "targets": a.targets, "tuned": a.tuned, "runs": []}
     for subject in a.subjects.split(","):
+        variants = {"paper shipped": {"estimator.kalman.model": "paper"},
+                    "per_cuff shipped": {"estimator.kalman.model": "per_cuff"}}
+        for item in a.tuned:
+            name, path = item.split("=", 1) if "=" in item else ("", item)
+            tuned = tomllib.loads(Path(path.format(subject=subject)).read_text())["estimator"]["kalman"]
+            variants[name or f"{tuned.get('model', 'paper')} tuned"] = {f"estimator.kalman.{k}": v
+                                                                         for k, v in tuned.items()}
         for name, changes in variants.items():
             cfg = base.with_changes(changes)
             o = run_offline(cfg, "right", subject, targets=list(range(1, a.targets + 1)), scheme="B", seed=a.seed)

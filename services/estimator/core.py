@@ -11,7 +11,11 @@ Jacobians J_s (6, 7) in m/rad (linear rows) and 1 (angular rows), Δt in s.
 - :class:`KalmanEstimator` (scheme B, eq. 8-17): random-walk state Γ (7), stacked measurement
   z̄ (15), Joseph-form posterior: filterpy's ``KalmanFilter`` recursion (:class:`FilterpyRecursion`).
   ``model="per_cuff"`` (opt-in, beyond the paper): the state is the 15 per-cuff contributions,
-  Γ̂ = their sum over the cuffs that reach each joint (:data:`KALMAN_MODELS`).
+  Γ̂ = their sum over the cuffs that reach each joint (:data:`KALMAN_MODELS`); with ``sensor_noise``
+  (``r_model = "sensor"``) its R is R_k = J_s^T Σ_s J_s at the sample's pose
+  (:func:`sensor_noise_covariance`). ``model="wrench"`` (opt-in, beyond the paper): the state is the
+  three sensors' wrenches (18), R = diag(σ²) the sensor noise itself, Γ̂ = Σ_s J_s^T x̂_s; optionally
+  with an innovation-adaptive Q (``q_adapt``, Mohamed & Schwarz 1999). docs/tuning.md.
 - :func:`comfort_level` (eq. 6, Table I).
 - :class:`Estimator`: the per-arm convenience wrapper the service runs (model Jacobians at the
   sample's pose -> contributions -> both schemes -> comfort -> :class:`TorqueEstimate`).
@@ -300,6 +304,8 @@ class KalmanEstimator:
         self._x = self._v[:nx]  # view into _v: the state x̂
         self._xn = np.zeros(nx)
         self._g = np.zeros(N_JOINTS)  # per_cuff: Γ̂ of the last step
+        #: steady state (gain matrix, posterior) once the covariance has converged, else None
+        self._ss: tuple[np.ndarray, np.ndarray] | None = None
         #: r_model "sensor": the per-axis sensor noise std (3, 6) (None: the constant diagonal R)
         self._sigma: np.ndarray | None = None
         self._Rk = np.zeros((N_MEAS, N_MEAS))  # r_model sensor: R of the current step
@@ -440,7 +446,8 @@ class KalmanEstimator:
         """r_model sensor: no precomputed schedule (R_k depends on the pose), filterpy's recursion every step."""
         self._M = np.zeros((0, self._nx, self._nx + len(SENSORS) * N_JOINTS))
         self._Ps = np.zeros((0, self._nx, self._nx))
-        self._n, self._k, self._ss = 0, 0, None
+        self._n, self._k = 0, 0
+        self._ss = None
         self._P_load = P_start.copy()
         self._kf.P = P_start.copy()
 
@@ -482,7 +489,7 @@ class KalmanEstimator:
         self._k = 0  # steps taken since the schedule was loaded
         self._kf.P = P_end.copy()  # where filterpy continues if the schedule runs out unconverged
         # steady state (gain matrix, posterior) once converged, else None
-        self._ss: tuple[np.ndarray, np.ndarray] | None = (self._M[-1], self._Ps[-1]) if converged else None
+        self._ss = (self._M[-1], self._Ps[-1]) if converged else None
 
     def set_noise(self, q: Any, r_upper: Any, r_forearm: Any, r_handle: Any, dt: float,
                   sensor_noise: Any | None = None) -> None:
@@ -640,7 +647,9 @@ class KalmanEstimator:
         self._k += 1
         x = kf.x[:, 0]
         self._x[:] = x
-        self._g[:] = self._G.dot(x)  # type: ignore[union-attr]  (per_cuff: G is set)
+        G = self._G
+        assert G is not None  # per_cuff: Γ̂ = G x̂
+        self._g[:] = G.dot(x)
         return self._g.copy()
 
     def _wrench_output(self, jacobians: Any) -> np.ndarray:
@@ -828,7 +837,7 @@ class Estimator:
                 self.kalman, self._C = kalman, kalman.input_buffer
         elif any(not np.array_equal(np.asarray(a), np.asarray(b))
                  for a, b in zip(new, kalman_args(self.cfg)[1], strict=True)) or (
-                sig is not None and not np.array_equal(sig, self.kalman.sensor_noise)):
+                sig is not None and not np.array_equal(sig, np.asarray(self.kalman.sensor_noise))):
             self.kalman.set_noise(*new, sensor_noise=sig)
         self._comfort = comfort
         self.set_scheme(scheme)

@@ -492,11 +492,18 @@ def _windows(arrays: Sequence[np.ndarray], length: int) -> np.ndarray:
 
 def block_log_likelihood(zw: np.ndarray, Aw: np.ndarray, sig2: np.ndarray, q: np.ndarray, dt: float,
                          burn: int = ML_BURN) -> float:
+    """:func:`block_filter_stats`' log-likelihood."""
+    return block_filter_stats(zw, Aw, sig2, q, dt, burn)[0]
+
+
+def block_filter_stats(zw: np.ndarray, Aw: np.ndarray, sig2: np.ndarray, q: np.ndarray, dt: float,
+                       burn: int = ML_BURN) -> tuple[float, float]:
     """Gaussian log-likelihood of the innovations (prediction-error decomposition) of one sensor block of
     the per_cuff filter with the state-dependent R_k = A_k^T diag(sig2) A_k, over windows filtered in
     parallel: ``zw`` (M, L, n) contributions, ``Aw`` (M, L, 6, n) the block's Jacobian columns, ``sig2``
     (6,) per-axis noise variance, ``q`` (n,) process noise intensity. Each window starts at x̂ = z[0],
-    P = Δt Q + R_0; the first ``burn`` innovations of a window are left out."""
+    P = Δt Q + R_0; the first ``burn`` innovations of a window are left out. Returns (log-likelihood,
+    mean NIS per degree of freedom)."""
     M, L, n = zw.shape
     Qd = dt * np.asarray(q, dtype=float)
     sd = np.sqrt(np.asarray(sig2, dtype=float))
@@ -504,7 +511,7 @@ def block_log_likelihood(zw: np.ndarray, Aw: np.ndarray, sig2: np.ndarray, q: np
     x = zw[:, 0].copy()
     B0 = Aw[:, 0] * sd[None, :, None]
     P = np.swapaxes(B0, 1, 2) @ B0 + np.diag(Qd)
-    ll = 0.0
+    ll, nis, cnt = 0.0, 0.0, 0
     for k in range(1, L):
         Pp = P + np.diag(Qd)
         Bk = Aw[:, k] * sd[None, :, None]
@@ -514,12 +521,30 @@ def block_log_likelihood(zw: np.ndarray, Aw: np.ndarray, sig2: np.ndarray, q: np
         e = zw[:, k] - x
         if k >= burn:
             _sign, logdet = np.linalg.slogdet(S)
-            ll -= 0.5 * float(np.sum(logdet) + np.einsum("mi,mij,mj->", e, Sinv, e))
+            m2 = float(np.einsum("mi,mij,mj->", e, Sinv, e))
+            ll -= 0.5 * (float(np.sum(logdet)) + m2)
+            nis += m2
+            cnt += M * n
         K = Pp @ Sinv
         x = x + np.einsum("mij,mj->mi", K, e)
         IK = eye - K
         P = IK @ Pp @ np.swapaxes(IK, 1, 2) + K @ R @ np.swapaxes(K, 1, 2)
-    return ll
+    return ll, nis / max(cnt, 1)
+
+
+def block_consistent_scale(zw: np.ndarray, Aw: np.ndarray, sig2: np.ndarray, q: np.ndarray, dt: float) -> float:
+    """The factor c on a block's q that makes the state-dependent filter's mean NIS per dof 1 (the lag-0
+    covariance-matching equation of :func:`consistent_q`, for the block's full S_k): a 1-D root in
+    log c over [e^-4, e^4], bounded (the end when the root is outside)."""
+    def excess(log_c: float) -> float:
+        return block_filter_stats(zw, Aw, sig2, q * math.exp(log_c), dt)[1] - 1.0
+    lo, hi = -4.0, 4.0
+    e_lo, e_hi = excess(lo), excess(hi)
+    if e_lo <= 0.0:
+        return math.exp(lo)
+    if e_hi >= 0.0:
+        return math.exp(hi)
+    return math.exp(brentq(excess, lo, hi, xtol=0.01))
 
 
 def _ml_block(zw: np.ndarray, Aw: np.ndarray, sig2_0: np.ndarray, q0: np.ndarray, dt: float
@@ -640,7 +665,9 @@ def tune_sensor(z_segments: Sequence[np.ndarray], w_segments: Sequence[np.ndarra
     (diagonal-R) values, the "before" of the report.
 
     1. Σ_s: the white part of every wrench axis in sensor space (:func:`sensor_white_noise`).
-    2. q: each channel's lag-0 consistency (:func:`consistent_q`) at the mean mapped noise.
+    2. q: each channel's lag-0 consistency (:func:`consistent_q`) at the mean mapped noise, then one
+       factor per sensor block so that the state-dependent filter's mean NIS is 1 there
+       (:func:`block_consistent_scale`: the same covariance-matching equation with the full S_k).
     3. ``ml=True`` only (a diagnostic, not the default: docs/tuning.md has why): maximum likelihood of
        the innovations of the state-dependent filter (prediction-error decomposition: Schweppe 1965;
        Mehra 1970; Shumway & Stoffer, Time Series Analysis, ch. 6), per sensor block (Q diagonal and
@@ -671,12 +698,15 @@ def tune_sensor(z_segments: Sequence[np.ndarray], w_segments: Sequence[np.ndarra
     sig2, q = sig2_w.copy(), q_init.copy()
     ll0 = ll1 = 0.0
     from services.estimator.core import MEAS_BLOCKS
-    for i, (a, b, nb) in enumerate(MEAS_BLOCKS if ml else ()):
+    for i, (a, b, nb) in enumerate(MEAS_BLOCKS):
         zw = _windows([z[:, a:b] for z in z_segments], length)
         Aw = _windows([j[:, i, :, :nb] for j in jac_segments], length)
-        sig2[i], q[a:b], l0, l1 = _ml_block(zw, Aw, sig2_w[i], q_init[a:b], dt)
-        ll0 += l0
-        ll1 += l1
+        # the diagonal channels' q, scaled per block until the full-R filter's innovations are consistent
+        q[a:b] = q_init[a:b] * block_consistent_scale(zw, Aw, sig2_w[i], q_init[a:b], dt)
+        if ml:
+            sig2[i], q[a:b], l0, l1 = _ml_block(zw, Aw, sig2_w[i], q[a:b], dt)
+            ll0 += l0
+            ll1 += l1
     q = np.maximum(q, Q_FLOOR_CUFF)
     sigma = np.sqrt(sig2)
     before = check_filter(z_segments, q0, r0, dt, "per_cuff")
