@@ -64,6 +64,9 @@ _SELECT: np.ndarray = np.eye(len(SENSORS) * N_JOINTS)[MEAS_INDEX]
 KALMAN_MODELS: tuple[str, ...] = ("paper", "per_cuff", "wrench")
 #: size of the "wrench" model's state and measurement: the three sensors' wrenches [fx fy fz tx ty tz]
 N_WRENCH: int = 6 * len(SENSORS)  # 18
+#: (18, 7) 1.0 where wrench axis row's sensor reaches the joint, else 0.0 (Γ̂ = x̂ @ (J_stacked * this))
+_WRENCH_REACH: np.ndarray = np.repeat(np.array([[1.0 if j < SENSOR_REACH[s] else 0.0 for j in range(N_JOINTS)]
+                                                for s in SENSORS]), 6, axis=0)
 #: scheme B's measurement-noise models (``estimator.kalman.r_model``): "diagonal" = the constant
 #: diag(r_upper, r_forearm, r_handle); "sensor" (per_cuff only) = R_k = J_s(q_k)^T Σ_s J_s(q_k) per
 #: sensor block, Σ_s = diag(sensor_noise_s^2) per wrench axis (the noise where it enters: the sensor)
@@ -303,7 +306,8 @@ class KalmanEstimator:
         self._c = self._v[nx:].reshape(len(SENSORS), n_in // len(SENSORS))
         self._x = self._v[:nx]  # view into _v: the state x̂
         self._xn = np.zeros(nx)
-        self._g = np.zeros(N_JOINTS)  # per_cuff: Γ̂ of the last step
+        self._g = np.zeros(N_JOINTS)  # per_cuff, wrench: Γ̂ of the last step
+        self._Jw = np.zeros((N_WRENCH, N_JOINTS))  # wrench: the stacked Jacobians of the step
         #: steady state (gain matrix, posterior) once the covariance has converged, else None
         self._ss: tuple[np.ndarray, np.ndarray] | None = None
         #: r_model "sensor": the per-axis sensor noise std (3, 6) (None: the constant diagonal R)
@@ -657,12 +661,12 @@ class KalmanEstimator:
         if jacobians is None:
             raise ValueError("estimator.kalman.model = 'wrench': the step needs the sample's sensor Jacobians")
         Js = [jacobians[s] for s in SENSORS] if isinstance(jacobians, Mapping) else jacobians
-        g = self._g
-        g[:] = 0.0
-        x = self._x
-        for i, (_a, _b, n) in enumerate(MEAS_BLOCKS):
-            g[:n] += x[6 * i:6 * i + 6].dot(Js[i][:, :n])
-        return g.copy()
+        Jw = self._Jw  # the three Jacobians stacked (18, 7), columns past each sensor's reach zeroed
+        Jw[0:6], Jw[6:12], Jw[12:18] = Js[0], Js[1], Js[2]
+        np.multiply(Jw, _WRENCH_REACH, out=Jw)
+        g = self._x.dot(Jw)
+        self._g[:] = g
+        return g
 
     def step_buffer(self, jacobians: Any = None) -> np.ndarray:
         """:meth:`step` on the contributions (wrench model: the wrenches (3, 6)) already in

@@ -210,7 +210,7 @@ def test_a_change_acts_from_the_next_cycle_without_a_jump(stack, what):
 
 
 def test_a_live_change_of_scheme_b_model_keeps_the_arm_armed(stack):
-    """estimator.kalman.model paper -> per_cuff -> paper while scheme B is published and the arm moves:
+    """estimator.kalman.model paper -> per_cuff -> wrench -> paper while scheme B is published and the arm moves:
     the estimator starts a new filter (no new run), every cycle stays in admittance, a torque is
     published for every seq, and the reference follows exactly those torques."""
     _st, io, s = stack
@@ -221,7 +221,7 @@ def test_a_live_change_of_scheme_b_model_keeps_the_arm_armed(stack):
         run = arm(io)
         query_config(s, ARM, "estimator", {"estimator.scheme": "B"})
         run.play(io, 30)
-        for model in ("per_cuff", "paper"):
+        for model in ("per_cuff", "wrench", "paper"):
             new = query_config(s, ARM, "estimator", {"estimator.kalman.model": model})
             assert new["estimator"]["kalman"]["model"] == model
             run.play(io, 30)  # asserts admittance (armed) every cycle
@@ -273,6 +273,7 @@ def test_invalid_changes_are_refused_naming_the_key_and_change_nothing(stack):
             ("estimator", packed({"estimator.kalman.q": [-1.0] * 7}), "estimator.kalman.q"),  # out of range
             ("estimator", packed({"estimator.kalman.model": "cuffs"}), "estimator.kalman.model"),  # not a choice
             ("estimator", packed({"estimator.kalman.q_handle": [1.0] * 6}), "estimator.kalman.q_handle"),  # length
+            ("estimator", packed({"estimator.kalman.r_model": "sensor"}), "estimator.kalman.r_model"),  # needs per_cuff
             # atomic: a valid key beside an invalid one is not applied either
             ("reference", packed({"reference.pd.filter_hz": 2.0, "reference.pd.kd": [-1.0] * 7}), "reference.pd.kd"),
             ("reference", packed({"limits.q_max": below.tolist()}), "limits.q_max"),  # the reference is outside
