@@ -497,13 +497,13 @@ def block_log_likelihood(zw: np.ndarray, Aw: np.ndarray, sig2: np.ndarray, q: np
 
 
 def block_filter_stats(zw: np.ndarray, Aw: np.ndarray, sig2: np.ndarray, q: np.ndarray, dt: float,
-                       burn: int = ML_BURN) -> tuple[float, float]:
+                       burn: int = ML_BURN, need_ll: bool = True) -> tuple[float, float]:
     """Gaussian log-likelihood of the innovations (prediction-error decomposition) of one sensor block of
     the per_cuff filter with the state-dependent R_k = A_k^T diag(sig2) A_k, over windows filtered in
     parallel: ``zw`` (M, L, n) contributions, ``Aw`` (M, L, 6, n) the block's Jacobian columns, ``sig2``
     (6,) per-axis noise variance, ``q`` (n,) process noise intensity. Each window starts at x̂ = z[0],
     P = Δt Q + R_0; the first ``burn`` innovations of a window are left out. Returns (log-likelihood,
-    mean NIS per degree of freedom)."""
+    mean NIS per degree of freedom; the log-likelihood is 0 when ``need_ll`` is False)."""
     M, L, n = zw.shape
     Qd = dt * np.asarray(q, dtype=float)
     sd = np.sqrt(np.asarray(sig2, dtype=float))
@@ -520,9 +520,8 @@ def block_filter_stats(zw: np.ndarray, Aw: np.ndarray, sig2: np.ndarray, q: np.n
         Sinv = np.linalg.inv(S)
         e = zw[:, k] - x
         if k >= burn:
-            _sign, logdet = np.linalg.slogdet(S)
             m2 = float(np.einsum("mi,mij,mj->", e, Sinv, e))
-            ll -= 0.5 * (float(np.sum(logdet)) + m2)
+            ll -= 0.5 * ((float(np.sum(np.linalg.slogdet(S)[1])) if need_ll else 0.0) + m2)
             nis += m2
             cnt += M * n
         K = Pp @ Sinv
@@ -532,19 +531,32 @@ def block_filter_stats(zw: np.ndarray, Aw: np.ndarray, sig2: np.ndarray, q: np.n
     return ll, nis / max(cnt, 1)
 
 
+#: samples per window of :func:`block_consistent_scale`'s batched filter, its iterations and tolerance
+CONSISTENCY_WINDOW = 150
+CONSISTENCY_ITER = 6
+CONSISTENCY_TOL = 0.005
+
+
 def block_consistent_scale(zw: np.ndarray, Aw: np.ndarray, sig2: np.ndarray, q: np.ndarray, dt: float) -> float:
     """The factor c on a block's q that makes the state-dependent filter's mean NIS per dof 1 (the lag-0
-    covariance-matching equation of :func:`consistent_q`, for the block's full S_k): a 1-D root in
-    log c over [e^-4, e^4], bounded (the end when the root is outside)."""
-    def excess(log_c: float) -> float:
-        return block_filter_stats(zw, Aw, sig2, q * math.exp(log_c), dt)[1] - 1.0
-    lo, hi = -4.0, 4.0
-    e_lo, e_hi = excess(lo), excess(hi)
-    if e_lo <= 0.0:
-        return math.exp(lo)
-    if e_hi >= 0.0:
-        return math.exp(hi)
-    return math.exp(brentq(excess, lo, hi, xtol=0.01))
+    covariance-matching equation of :func:`consistent_q`, for the block's full S_k): secant iterations
+    on log(mean NIS) against log c from c = 1 (mean NIS falls as q grows), at most CONSISTENCY_ITER
+    filter passes, |log mean NIS| <= CONSISTENCY_TOL, c within [e^-4, e^4]. Deterministic."""
+    def g(log_c: float) -> float:
+        return math.log(block_filter_stats(zw, Aw, sig2, q * math.exp(log_c), dt, need_ll=False)[1])
+    x0, g0 = 0.0, g(0.0)
+    if abs(g0) <= CONSISTENCY_TOL:
+        return 1.0
+    x1 = float(np.clip(x0 + g0, -4.0, 4.0))  # first step: mean NIS ∝ 1/c
+    g1 = g(x1)
+    for _ in range(CONSISTENCY_ITER - 2):
+        if abs(g1) <= CONSISTENCY_TOL or g1 == g0:
+            break
+        x2 = float(np.clip(x1 - g1 * (x1 - x0) / (g1 - g0), -4.0, 4.0))
+        if x2 == x1:
+            break
+        x0, g0, x1, g1 = x1, g1, x2, g(x2)
+    return math.exp(x1 if abs(g1) <= abs(g0) else x0)
 
 
 def _ml_block(zw: np.ndarray, Aw: np.ndarray, sig2_0: np.ndarray, q0: np.ndarray, dt: float
@@ -695,15 +707,18 @@ def tune_sensor(z_segments: Sequence[np.ndarray], w_segments: Sequence[np.ndarra
     r_map0 = mapped_noise(jac_all, np.sqrt(sig2_w))
     q_init = np.array([consistent_q([z[:, i] for z in z_segments], float(r_map0[i]), dt) for i in range(N_MEAS)])
     length = min(ML_WINDOW, min(z.shape[0] for z in z_segments))
+    clen = min(CONSISTENCY_WINDOW, length)
     sig2, q = sig2_w.copy(), q_init.copy()
     ll0 = ll1 = 0.0
     from services.estimator.core import MEAS_BLOCKS
     for i, (a, b, nb) in enumerate(MEAS_BLOCKS):
-        zw = _windows([z[:, a:b] for z in z_segments], length)
-        Aw = _windows([j[:, i, :, :nb] for j in jac_segments], length)
         # the diagonal channels' q, scaled per block until the full-R filter's innovations are consistent
-        q[a:b] = q_init[a:b] * block_consistent_scale(zw, Aw, sig2_w[i], q_init[a:b], dt)
+        q[a:b] = q_init[a:b] * block_consistent_scale(
+            _windows([z[:, a:b] for z in z_segments], clen), _windows([j[:, i, :, :nb] for j in jac_segments], clen),
+            sig2_w[i], q_init[a:b], dt)
         if ml:
+            zw = _windows([z[:, a:b] for z in z_segments], length)
+            Aw = _windows([j[:, i, :, :nb] for j in jac_segments], length)
             sig2[i], q[a:b], l0, l1 = _ml_block(zw, Aw, sig2_w[i], q[a:b], dt)
             ll0 += l0
             ll1 += l1
