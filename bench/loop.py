@@ -53,7 +53,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import RESULTS, print_table, save_to, stats_us  # noqa: E402
 from exo_runtime.discovery import wait_services  # noqa: E402
-from exo_runtime.host import Host  # noqa: E402
+from exo_runtime.host import Host, component_class  # noqa: E402
 from exo_runtime.launcher import LocalStack  # noqa: E402
 from exo_runtime.session import zenoh_config  # noqa: E402
 from exo_ul8 import ARMS, N_JOINTS, SENSORS, keys  # noqa: E402
@@ -68,13 +68,19 @@ from services.sensor_io.sim.backend import SimBackend  # noqa: E402
 WARMUP_S = 2.0  #: arming and warm-up before the measured window (s)
 
 
-LAYOUTS = ("separate", "composed", "composed-per-arm", "per-arm")
+LAYOUTS = ("separate", "composed", "composed-per-arm", "per-arm", "composed-io", "composed-all")
+#: layouts whose control components (and recorder) run in the bench process, i.e. beside sensor_io
+IN_PROCESS = {"composed-io": ("estimator", "reference"), "composed-all": ("estimator", "reference", "recorder")}
 
 
 def layout_services(layout: str, cfg: str, out_mcap: Path) -> list[tuple[str, str, list[str]]]:
     """(name, module, args) of the processes of a layout (the recorder always runs)."""
     common = ["--config", cfg]
     procs = [("recorder", "services.recorder", [*common, "--arm", "both", "--out", str(out_mcap)])]
+    if layout == "composed-io":
+        return procs
+    if layout == "composed-all":
+        return []
     if layout == "separate":
         procs += [(n, f"services.{n}", [*common, "--arm", "both"]) for n in ("estimator", "reference")]
     elif layout == "per-arm":
@@ -143,10 +149,16 @@ class FeedbackBackend(Backend):
         self.seq = 0
         self.rng = np.random.default_rng(1 if arm == "right" else 2)
         self.flags = {x: 0 for x in SENSORS}
+        self._noise = np.empty((0, len(SENSORS), 6))
+        self._k = 0
 
     def read(self) -> SensorSample:
         t_ns = int(round(self.seq * self.cfg.dt * 1e9))
-        w = {x: self.rng.normal(scale=0.1, size=6) for x in SENSORS}
+        if self._k == len(self._noise):  # the sensor noise drawn 1000 samples at a time (the bench's own CPU)
+            self._noise, self._k = self.rng.normal(scale=0.1, size=(1000, len(SENSORS), 6)), 0
+        noise = self._noise[self._k]
+        self._k += 1
+        w = dict(zip(SENSORS, noise, strict=True))
         w["handle"][0] += self.PUSH_N * math.sin(2 * math.pi * 0.2 * t_ns / 1e9)
         msg = SensorSample(arm=self.arm, seq=self.seq, t_ns=t_ns, q=self.q.copy(), dq=self.dq.copy(), wrench=w,
                            flags=self.flags)
@@ -210,7 +222,7 @@ def cpu_seconds(procs: dict[str, psutil.Process]) -> dict[str, float]:
 
 
 def run_loop(stack: LocalStack, s: zenoh.Session, cfg_path: str, rate_hz: float, seconds: float,
-             arm_model: str = "feedback") -> dict:
+             arm_model: str = "feedback", hosted: tuple[str, ...] = (), out_mcap: Path | None = None) -> dict:
     dt = 1.0 / rate_hz
     warm = int(WARMUP_S * rate_hz)
     n = int(seconds * rate_hz)
@@ -246,8 +258,14 @@ def run_loop(stack: LocalStack, s: zenoh.Session, cfg_path: str, rate_hz: float,
         recs[arm] = {"sent": {}, "arrived": {}, "mode": {}, "sim_cpu_ns": 0, "on_read": on_read}
         b = timed(ARM_MODELS[arm_model])(arm, dep.arm(arm), rec=recs[arm])
         loops.append(TimedLoop(node, b, speed=1.0, ref_timeout_s=dt))
+    node.on_estop(lambda e: [lp.on_estop(e) for lp in loops])  # the re-arm reaches sensor_io's guard too
+    args = argparse.Namespace(config=cfg_path, out=str(out_mcap), meta=None, rx=None, view=False,
+                              hosted=("sensor_io", *hosted))
+    for name in hosted:  # the components hosted beside sensor_io (IN_PROCESS layouts)
+        host.add(component_class(name), dep, list(ARMS), args)
     host.ready()
-    estop = host.session.declare_publisher(keys.ESTOP)
+    host.start()
+    estop = s.declare_publisher(keys.ESTOP)  # from another session: the components hosted here hear it
     threads = [threading.Thread(target=lp.run, args=(stop,), name=f"sensor_io-{lp.arm}", daemon=True) for lp in loops]
     for t in threads:
         t.start()
@@ -256,7 +274,7 @@ def run_loop(stack: LocalStack, s: zenoh.Session, cfg_path: str, rate_hz: float,
     rearms = 0
     while "t0" not in window and not stop.is_set():
         modes = {a: (recs[a]["mode"][max(recs[a]["mode"])] if recs[a]["mode"] else None) for a in ARMS}
-        if not all(m == "admittance" for m in modes.values()):
+        if not all(m == "admittance" for m in modes.values()) or not all(lp.guard.armed for lp in loops):
             estop.put(EStop(arm="both", seq=0, t_ns=0, engaged=False, source="bench").encode())
             rearms += 1
         time.sleep(0.1)  # the bench's arming cadence, not a synchronisation
@@ -301,13 +319,16 @@ def measure(layout: str, rate: float, seconds: float, log_root: Path, arm_model:
             _wait_port(st.endpoint)
             for name, module, args in layout_services(layout, str(cfg), Path(tmp) / "loop.mcap"):
                 st.spawn(name, module, args)
+            hosted = IN_PROCESS.get(layout, ())
             s = zenoh.open(zenoh_config(mode="peer", connect=[st.endpoint]))
             try:
-                wait_services(s, list(ARMS), ("estimator", "reference", "recorder"), timeout_s=90)
+                remote = tuple(n for n in ("estimator", "reference", "recorder") if n not in hosted)
+                if remote:
+                    wait_services(s, list(ARMS), remote, timeout_s=90)
                 hop = stats_us(hop_baseline(st, s))
                 hop_idle = stats_us(hop_baseline(st, s, n=min(2000, int(rate * 5)), period_s=1.0 / rate))
                 st.terminate("echo")
-                r = run_loop(st, s, str(cfg), rate, seconds, arm_model)
+                r = run_loop(st, s, str(cfg), rate, seconds, arm_model, hosted, Path(tmp) / "loop.mcap")
             finally:
                 s.close()
         finally:

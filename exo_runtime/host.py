@@ -76,8 +76,8 @@ COMPONENTS: dict[str, str] = {
     "recorder": "services.recorder.component:RecorderComponent",
 }
 #: the order components of one process are built in (data flow order), whatever the order on the
-#: command line; a Zenoh input read by several of them reaches them in the reverse order (consumers
-#: first, see Host._add_input)
+#: command line; an input read by several of them (from Zenoh or from a local writer) reaches them in
+#: the reverse order (consumers first, see Host._add_input)
 ORDER: tuple[str, ...] = tuple(COMPONENTS)
 
 _REJECT_LOG_PERIOD_S = 1.0
@@ -476,9 +476,12 @@ class Host:
         return out
 
     def _local_readers(self, out: Output) -> tuple[Input, ...]:
+        """The readers of ``out`` in this process, consumers of the next stage first (as for a Zenoh
+        input, see _add_input: sensor_io hosted with the estimator and the reference hands its sample
+        to the reference before the estimator answers it)."""
         ke = zenoh.KeyExpr(out.key)
         readers = []
-        for ch in self._ordered():
+        for ch in reversed(self._ordered()):
             for inp in ch.inputs:
                 if ch is out._owner and not inp.raw:
                     continue  # a component never gets its own messages back (a recorder records its own Status)

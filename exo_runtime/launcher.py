@@ -101,8 +101,13 @@ class LocalStack:
 
 
 #: how the control components run: one process per service (the default), or estimator + reference
-#: (+ mirror) hosted in one process ``control`` for the requested arms, or one such process per arm
-LAYOUTS: tuple[str, ...] = ("separate", "composed", "composed-per-arm")
+#: (+ mirror) hosted in one process ``control`` for the requested arms, or one such process per arm, or
+#: sensor_io hosted with them in ``control`` (``composed-io``: one callback chain per cycle in sensor_io's
+#: cycle thread, no network hop on the control path; the recorder apart), or the recorder too
+#: (``composed-all``: one process, nothing of the control path on the network)
+LAYOUTS: tuple[str, ...] = ("separate", "composed", "composed-per-arm", "composed-io", "composed-all")
+#: the layouts whose sensor_io runs in the ``control`` process
+IO_LAYOUTS: tuple[str, ...] = ("composed-io", "composed-all")
 
 
 def default_services(config: str | None, arms: str, speed: float, out_mcap: Path | None,
@@ -110,15 +115,31 @@ def default_services(config: str | None, arms: str, speed: float, out_mcap: Path
                      layout: str = "separate") -> list[tuple[str, str, list[str]]]:
     """(name, module, args) of the usual stack. ``layout`` "separate": one process per service serves
     the requested arms; "composed": ``exo run estimator reference [mirror]`` in one process
-    (``control``); "composed-per-arm": one such process per arm (``control-right``, ``control-left``).
-    Either way the other processes see the same keys, Status and liveliness."""
+    (``control``); "composed-per-arm": one such process per arm (``control-right``, ``control-left``);
+    "composed-io": ``exo run sensor_io estimator reference [mirror]`` (``control``), "composed-all": the
+    recorder in it too. Either way the other processes see the same keys, Status and liveliness."""
     if layout not in LAYOUTS:
         raise ConfigError(f"layout {layout!r} is not one of {list(LAYOUTS)}")
     cfg = ["--config", config] if config else []
     common = ["--arm", arms, *cfg]
     wait = "estimator,reference" + (",recorder" if out_mcap is not None else "") + (",mirror" if mirror else "")
-    io = [*common, "--backend", "sim", "--speed", str(speed), "--wait-for", wait]
-    out = [("sensor_io", "services.sensor_io", io)]
+    io = ["--backend", "sim", "--speed", str(speed), "--wait-for", wait]
+    rec = None
+    if out_mcap is not None:
+        rec = ["--out", str(out_mcap)]
+        if meta:
+            rec += ["--meta", json.dumps(meta)]
+    if layout in IO_LAYOUTS:
+        components = ["sensor_io", "estimator", "reference", *(["mirror"] if mirror else [])]
+        argv = [*common, *io]
+        if layout == "composed-all" and rec is not None:
+            components.append("recorder")
+            argv += rec
+        out = [("control", "exo_runtime.run", [*components, *argv])]
+        if layout == "composed-io" and rec is not None:
+            out.insert(0, ("recorder", "services.recorder", [*common, *rec]))
+        return out
+    out = [("sensor_io", "services.sensor_io", [*common, *io])]
     if layout == "separate":
         out += [("estimator", "services.estimator", common), ("reference", "services.reference", common)]
         if mirror:
@@ -129,11 +150,8 @@ def default_services(config: str | None, arms: str, speed: float, out_mcap: Path
             out += [(f"control-{a}", "exo_runtime.run", [*components, "--arm", a, *cfg]) for a in ("right", "left")]
         else:  # the mirror needs both arms in one process (leader sensors, follower targets)
             out.append(("control", "exo_runtime.run", [*components, *(["mirror"] if mirror else []), *common]))
-    if out_mcap is not None:
-        rec = [*common, "--out", str(out_mcap)]
-        if meta:
-            rec += ["--meta", json.dumps(meta)]
-        out.insert(0, ("recorder", "services.recorder", rec))
+    if rec is not None:
+        out.insert(0, ("recorder", "services.recorder", [*common, *rec]))
     return out
 
 
@@ -163,7 +181,7 @@ def can_trial_services(config: str, arms: str, speed: float, out_mcap: Path | No
     sp = can_speed(speed)
     out: list[tuple[str, str, list[str]]] = []
     for name, module, args in default_services(config, arms, speed, out_mcap, meta, mirror, layout):
-        if name == "sensor_io":
+        if "--backend" in args:  # the process hosting sensor_io (sensor_io, or control in an IO layout)
             args = _set_option(args, "--backend", "can")
             args = _set_option(args, "--speed", f"{sp:g}")
             wait = args[args.index("--wait-for") + 1] if "--wait-for" in args else "estimator,reference"

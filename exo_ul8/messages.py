@@ -745,9 +745,9 @@ class SensorSample(Message):
         """"" or a sentence naming the first sensor whose |force| (N) or |torque| (N·m) is above the
         bound (``safety.max_wrench_force`` / ``safety.max_wrench_torque``)."""
         for s in SENSORS:
-            w = self.wrench[s]
-            f = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
-            t = math.sqrt(w[3] * w[3] + w[4] * w[4] + w[5] * w[5])
+            fx, fy, fz, tx, ty, tz = self.wrench[s].tolist()  # Python floats: 10x cheaper than numpy scalars
+            f = math.sqrt(fx * fx + fy * fy + fz * fz)
+            t = math.sqrt(tx * tx + ty * ty + tz * tz)
             if not f <= max_force_n:  # NaN-safe
                 return f"{s} sensor: |force| {f:.1f} N above safety.max_wrench_force = {max_force_n:g} N"
             if not t <= max_torque_nm:

@@ -96,6 +96,8 @@ class ArmLoop:
         self.truth_pub: Output | None = None  # exo/{arm}/truth, declared at the first GroundTruth (sim backend only)
         self.cond = threading.Condition()
         self.cur_seq = -1  #: seq of the sample of the running cycle
+        #: perf_counter time after which a reference for ``cur_seq`` is late (the sample's read + the timeout)
+        self.ref_deadline = float("inf")
         self.current: JointReference | None = None  #: the reference answering ``cur_seq``
         #: checks every reference on its own (docs/safety.md); bounds from the deployment file only
         self.guard = ReferenceGuard(self.arm, GuardLimits.from_config(backend.cfg))
@@ -126,7 +128,10 @@ class ArmLoop:
             if not self.guard.on_reference(ref).use:
                 self.node.counters["reference_refused"] += 1
                 return
-            if ref.seq != self.cur_seq:
+            if ref.seq != self.cur_seq or time.perf_counter() > self.ref_deadline:
+                # late: a later cycle runs, or this one's wait is over (also when the reference was produced
+                # within this loop's own publish, sensor_io hosted with the control components: a chain
+                # slower than the timeout is a missed reference there as over the network)
                 self.node.counters["late_reference"] += 1
                 return
             if self.current is None:
@@ -291,13 +296,16 @@ class ArmLoop:
                 t0_ns = sample.t_ns
             with self.cond:
                 self.cur_seq, self.current = sample.seq, None
+                self.ref_deadline = deadline = time.perf_counter() + self._timeout()
+            # hosted with the control components, this put runs their whole chain (estimator, reference and
+            # this loop's _on_reference, which checks the reference as one from the network) before it returns
             self.pub.put(sample)
             self.node.counters["published"] += 1
             if (truth := b.truth()) is not None:  # simulation only: the person's true torques, own key
                 if self.truth_pub is None:
                     self.truth_pub = self.node.writes(keys.truth(self.arm), GroundTruth)
                 self.truth_pub.put(truth)
-            ref = self._wait_reference(sample.seq, self._timeout())
+            ref = self._wait_reference(sample.seq, deadline)
             with self.cond:
                 if ref is None:
                     self.misses += 1
@@ -350,10 +358,9 @@ class ArmLoop:
                         self.node.counters["clock_jumps"] += 1
                     wall0_ns, t0_ns = time.monotonic_ns(), sample.t_ns
 
-    def _wait_reference(self, seq: int, timeout_s: float) -> JointReference | None:
-        """The reference answering sample ``seq`` (the first one the guard's stream check let through),
-        or None after ``timeout_s``."""
-        deadline = time.perf_counter() + timeout_s
+    def _wait_reference(self, seq: int, deadline: float) -> JointReference | None:
+        """The reference answering sample ``seq`` (the first one the guard's stream check let through, in
+        time), or None once ``time.perf_counter()`` passed ``deadline``."""
         with self.cond:
             while self.current is None or self.current.seq != seq:
                 remaining = deadline - time.perf_counter()

@@ -103,6 +103,12 @@ class ReferenceGuard:
         self._have_cmd = False
         self._misses = 0
         self._pending: list[tuple[str, str]] = []  # latches raised between cycles (stream events)
+        # the bounds of _check_values as Python floats, for _passes (computed as _check_values computes them)
+        lim = limits
+        self._lo = (lim.q_min - POS_TOL).tolist()
+        self._hi = (lim.q_max + POS_TOL).tolist()
+        self._dq_hi = (lim.dq_max * (1 + REL_TOL)).tolist()
+        self._dv_hi = (1 * lim.dv * (1 + REL_TOL) + 1e-12).tolist()
 
     # ---- events
     def _count(self, key: str) -> None:
@@ -206,8 +212,34 @@ class ReferenceGuard:
     def _check(self, sample: SensorSample, ref: JointReference, missed: int) -> str:
         """"" or why ``ref`` (moving) must not reach the drives. Huge finite values may overflow to inf
         on the way: every comparison below refuses them (NaN-safe), so the warnings are silenced."""
+        if missed == 0 and self._passes(sample, ref):
+            return ""
         with np.errstate(over="ignore", invalid="ignore"):
             return self._check_values(sample, ref, missed)
+
+    def _passes(self, sample: SensorSample, ref: JointReference) -> bool:
+        """True only if every check of :meth:`_check_values` passes for a reference with no missed cycle
+        before it: the same comparisons on the same float64 values, joint by joint on Python floats (a
+        few µs instead of a few dozen numpy calls). False (any failure, NaN included) leaves the verdict
+        and its sentence to :meth:`_check_values`."""
+        dt, lo, hi, dq_hi, dv_hi = self.limits.dt, self._lo, self._hi, self._dq_hi, self._dv_hi
+        q, dq = ref.q_ref.tolist(), ref.dq_ref.tolist()
+        for j in range(N_JOINTS):
+            x, v = q[j], dq[j]
+            e = x + dt * v
+            if not (lo[j] <= x <= hi[j] and lo[j] <= e <= hi[j] and abs(v) <= dq_hi[j]):
+                return False
+        if self._moving:
+            q_prev, dq_prev = self._q.tolist(), self._dq.tolist()
+            for j in range(N_JOINTS):
+                if not (abs(dq[j] - dq_prev[j]) <= dv_hi[j] and abs(q[j] - (q_prev[j] + dt * dq_prev[j])) <= STEP_TOL):
+                    return False
+        else:
+            q_meas, start = sample.q.tolist(), self.limits.max_start_offset
+            for j in range(N_JOINTS):
+                if not (abs(dq[j]) <= dv_hi[j] and abs(q[j] - q_meas[j]) <= start):
+                    return False
+        return True
 
     def _check_values(self, sample: SensorSample, ref: JointReference, missed: int) -> str:
         lim = self.limits

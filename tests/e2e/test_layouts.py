@@ -9,7 +9,7 @@ from __future__ import annotations
 import pytest
 import zenoh
 
-from exo_runtime.launcher import LAYOUTS, LocalStack, default_services
+from exo_runtime.launcher import IO_LAYOUTS, LAYOUTS, LocalStack, default_services
 from exo_runtime.session import zenoh_config
 from exo_ul8 import keys
 from exo_ul8.config import load_config
@@ -44,13 +44,13 @@ def _run(tmp_path, layout: str, attempt: int = 0) -> tuple[dict, dict, list[str]
 
 
 def test_every_layout_gives_bit_identical_torques_and_references(tmp_path):
-    assert LAYOUTS == ("separate", "composed", "composed-per-arm")
+    assert LAYOUTS == ("separate", "composed", "composed-per-arm", *IO_LAYOUTS)  # IO layouts: test_io_layout.py
     # The re-arm (an EStop on its own key) races the samples through the router: under load it has been
     # seen to land a few cycles late. What is compared is the computation, so a layout whose arming cycle
     # differs from the base's is run again (bounded); any other difference fails.
     runs = {"separate": _run(tmp_path, "separate")}
     first = {a: m.index("admittance") if "admittance" in m else -1 for a, m in runs["separate"][1].items()}
-    for layout in LAYOUTS[1:]:
+    for layout in ("composed", "composed-per-arm"):  # the layouts whose sensor_io the test can play
         for attempt in range(3):
             runs[layout] = _run(tmp_path, layout, attempt)
             if {a: m.index("admittance") if "admittance" in m else -1 for a, m in runs[layout][1].items()} == first:

@@ -227,3 +227,36 @@ def test_a_late_reference_repeats_the_last_command_and_the_next_one_continues():
     loop.genuine_step(np.full(7, 0.2))  # the reference moved on meanwhile (its answer for that cycle was late)
     loop.genuine_step(np.full(7, 0.2))
     assert loop.cycle().move and loop.g.code == ""
+
+
+near = st.one_of(st.floats(-1e-5, 1e-5), st.sampled_from([0.0, 1e-9, -1e-9, 1e-6, -1e-6, 2e-6, 1e300, -1e300]))
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(moving=st.booleans(), dq_prev=vec7, q_off=st.lists(near, min_size=7, max_size=7),
+       dq_scale=st.floats(-1.2, 1.2), edge=st.sampled_from(["none", "q_min", "q_max", "dq_max", "dv"]), j=st.integers(0, 6))
+def test_the_fast_accept_never_accepts_what_the_full_checks_refuse(moving, dq_prev, q_off, dq_scale, edge, j):
+    """ReferenceGuard._passes (the per-cycle fast path) is True only where _check_values returns "" (the
+    refusal sentence always comes from the full checks), at the bounds' rounding edges too."""
+    g = ReferenceGuard("right", LIM)
+    dq_prev = np.clip(np.nan_to_num(dq_prev), -LIM.dq_max, LIM.dq_max) * 0.5
+    g._moving = moving
+    g._q[:] = Q0
+    g._dq[:] = dq_prev
+    dq = (dq_prev + dq_scale * LIM.dv) if moving else dq_scale * LIM.dv
+    q = (Q0 + CFG.dt * dq_prev if moving else Q0.copy()) + np.array(q_off)
+    if edge == "q_min":
+        q[j] = LIM.q_min[j] - 1e-9 + q_off[j] * 1e-3
+    elif edge == "q_max":
+        q[j] = LIM.q_max[j] + 1e-9 + q_off[j] * 1e-3
+    elif edge == "dq_max":
+        dq[j] = LIM.dq_max[j] * (1 + 1e-9) + q_off[j] * 1e-3
+    elif edge == "dv":
+        dq[j] = (dq_prev[j] if moving else 0.0) + LIM.dv[j] * (1 + 1e-9) + 1e-12 + q_off[j] * 1e-3
+    s = _sample(0, Q0)
+    ref = _ref(0, q, dq)
+    with np.errstate(over="ignore", invalid="ignore"):
+        full = g._check_values(s, ref, 0)
+    if g._passes(s, ref):
+        assert full == "", full
+    assert g._check(s, ref, 0) == full

@@ -1,0 +1,138 @@
+"""sensor_io hosted with the control components (the launcher's ``composed-io`` / ``composed-all``):
+one callback chain per cycle in sensor_io's own cycle thread, on real Zenoh sessions on loopback.
+
+The boundary keeps its rules: every reference still goes through sensor_io's decode (a checked local
+copy) and its guard, and a reference the chain produces later than the cycle's timeout counts as
+missed, exactly as one arriving late over the network."""
+
+from __future__ import annotations
+
+import argparse
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from exo_runtime.host import Host
+from exo_ul8 import keys
+from exo_ul8.config import load_config
+from exo_ul8.messages import EStop, JointReference, SensorSample
+from services.estimator.component import EstimatorComponent
+from services.reference.component import ReferenceComponent
+from services.sensor_io.component import ArmLoop, SensorIOComponent
+from services.sensor_io.sim.backend import SimBackend
+
+ARM = "right"
+WAIT_S = 30.0
+
+
+def _until(pred, timeout_s: float = WAIT_S) -> bool:
+    """Poll a condition of another thread, bounded (retry until seen)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.005)
+    return bool(pred())
+
+
+def test_sensor_io_hosted_with_estimator_and_reference_closes_the_loop_in_its_cycle(session_factory):
+    dep = load_config("deploy/config/default.toml")
+    host = Host(session_factory())
+    args = argparse.Namespace(backend="sim", speed=0.0, replay_file=None, wait_for="",
+                              hosted=("sensor_io", "estimator", "reference"))
+    observer = session_factory()
+    seen: dict[str, dict[int, bytes]] = {"sensors": {}, "reference": {}}
+    lock = threading.Lock()
+
+    def on(kind: str, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        seq = (SensorSample if kind == "sensors" else JointReference).decode(payload).seq
+        with lock:
+            seen[kind][seq] = payload
+
+    subs = [observer.declare_subscriber(keys.sensors(ARM), lambda s: on("sensors", s)),
+            observer.declare_subscriber(keys.reference(ARM), lambda s: on("reference", s))]
+    estop = observer.declare_publisher(keys.ESTOP)
+    try:
+        io = host.add(SensorIOComponent, dep, [ARM], args)
+        host.add(EstimatorComponent, dep, [ARM], args)
+        host.add(ReferenceComponent, dep, [ARM], args)
+        host.ready()
+        host.start()
+        loop: ArmLoop = io.loops[ARM]  # type: ignore[attr-defined]
+
+        def admitting() -> list[int]:
+            with lock:
+                return [k for k, p in seen["reference"].items() if JointReference.decode(p).mode == "admittance"]
+
+        # re-arm (the reference and sensor_io's guard) until the remote view shows admittance, bounded
+        for _ in range(200):
+            estop.put(EStop(arm=ARM, seq=0, t_ns=0, engaged=False, source="test").encode())
+            if _until(lambda: bool(admitting()) and loop.guard.armed, 0.25):
+                break
+        assert admitting(), "no admittance reference seen"
+        first = min(admitting())
+        assert _until(lambda: len([k for k in admitting() if k > first]) >= 200)
+        moved = _until(lambda: not loop.holding)
+    finally:
+        host.close()
+        for s in subs:
+            s.undeclare()
+        estop.undeclare()
+    # every reference the network sees answers a sample the network saw (seq and t_ns)
+    with lock:
+        refs = {k: JointReference.decode(p) for k, p in seen["reference"].items()}
+        samples = {k: SensorSample.decode(p) for k, p in seen["sensors"].items()}
+    for k, r in refs.items():
+        assert k in samples and r.t_ns == samples[k].t_ns
+    assert moved and loop.guard.armed, loop.guard.code  # sensor_io's guard took the references: the arm moved
+    counters = {ch: dict(c.counters) for ch, c in host.components.items()}
+    for ch, c in counters.items():
+        assert not [k for k in c if k.startswith(("rejected", "handler_errors"))], (ch, c)
+    io_c = counters["sensor_io"]
+    assert "guard:reference_refused" not in io_c and "reference_future" not in io_c, io_c
+    # in lockstep (the chain runs inside the put) the reference is there when sensor_io looks for it
+    assert io_c.get("late_reference", 0) == 0 and io_c.get("missed_reference", 0) == 0, io_c
+
+
+class _Answerer:
+    """A stand-in for the control components hosted with sensor_io: answers each sample with a hold
+    reference in the same call (inside sensor_io's put)."""
+
+    def __init__(self, host: Host):
+        port = host.port("reference", [ARM])
+        self.out = port.writes(keys.reference(ARM), JointReference)
+        port.reads(keys.sensors(ARM), SensorSample, self._on, arm=ARM)
+
+    def _on(self, s: SensorSample) -> None:
+        self.out.put(JointReference(arm=ARM, seq=s.seq, t_ns=s.t_ns, mode="hold", q_ref=np.array(s.q, float),
+                                    dq_ref=np.zeros(7)))
+
+
+def _run_cycles(session_factory, ref_timeout_s: float, n: int = 20) -> dict[str, int]:
+    dep = load_config("deploy/config/default.toml")
+    host = Host(session_factory())
+    node = host.port("sensor_io", [ARM])
+    loop = ArmLoop(node, SimBackend(ARM, dep.arm(ARM)), speed=0.0, ref_timeout_s=ref_timeout_s)
+    _Answerer(host)
+    host.ready()
+    stop = threading.Event()
+    t = threading.Thread(target=loop.run, args=(stop,), daemon=True)
+    t.start()
+    try:
+        assert _until(lambda: node.counters["published"] >= n)
+    finally:
+        stop.set()
+        t.join(timeout=10)
+        host.close()
+    return dict(node.counters)
+
+
+def test_a_reference_produced_within_the_put_but_after_the_timeout_is_a_missed_reference(session_factory):
+    late = _run_cycles(session_factory, ref_timeout_s=0.0)  # every answer comes after its cycle's deadline
+    assert late["late_reference"] >= late["published"] - 1 and late["missed_reference"] >= late["published"] - 1
+    assert late.get("guard:stale_reference", 0) >= 1  # ... and the guard holds on a stale stream
+    in_time = _run_cycles(session_factory, ref_timeout_s=30.0)
+    assert in_time.get("late_reference", 0) == 0 and in_time.get("missed_reference", 0) == 0, in_time
