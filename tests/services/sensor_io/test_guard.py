@@ -234,7 +234,8 @@ near = st.one_of(st.floats(-1e-5, 1e-5), st.sampled_from([0.0, 1e-9, -1e-9, 1e-6
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(moving=st.booleans(), dq_prev=vec7, q_off=st.lists(near, min_size=7, max_size=7),
-       dq_scale=st.floats(-1.2, 1.2), edge=st.sampled_from(["none", "q_min", "q_max", "dq_max", "dv"]), j=st.integers(0, 6))
+       dq_scale=st.floats(-1.2, 1.2), edge=st.sampled_from(["none", "q_min", "q_max", "dq_max", "dv"]),
+       j=st.integers(0, 6))
 def test_the_fast_accept_never_accepts_what_the_full_checks_refuse(moving, dq_prev, q_off, dq_scale, edge, j):
     """ReferenceGuard._passes (the per-cycle fast path) is True only where _check_values returns "" (the
     refusal sentence always comes from the full checks), at the bounds' rounding edges too."""
