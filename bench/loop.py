@@ -36,13 +36,14 @@ kept under "runs"). A benchmark, not a test: nothing here asserts a time.
 from __future__ import annotations
 
 import argparse
+import logging
 import math
-import socket
 import statistics
 import sys
 import tempfile
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -51,9 +52,9 @@ import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.common import RESULTS, print_table, save_to, stats_us  # noqa: E402
+from bench.common import RESULTS, hop_baseline, hop_baselines, print_table, save_to, start_stack, stats_us  # noqa: E402, F401
 from exo_runtime.discovery import wait_services  # noqa: E402
-from exo_runtime.host import Host, component_class  # noqa: E402
+from exo_runtime.host import ComponentHost, Host, component_class  # noqa: E402
 from exo_runtime.launcher import LocalStack  # noqa: E402
 from exo_runtime.session import zenoh_config  # noqa: E402
 from exo_ul8 import ARMS, N_JOINTS, SENSORS, keys  # noqa: E402
@@ -62,7 +63,6 @@ from exo_ul8.messages import EStop, JointReference, SensorSample  # noqa: E402
 from exo_ul8.protocol import start_posture  # noqa: E402
 from services.sensor_io.backend import Backend  # noqa: E402
 from services.sensor_io.component import ArmLoop  # noqa: E402
-from services.sensor_io.pacing import Pacer  # noqa: E402
 from services.sensor_io.sim.backend import SimBackend  # noqa: E402
 
 WARMUP_S = 2.0  #: arming and warm-up before the measured window (s)
@@ -93,42 +93,6 @@ def layout_services(layout: str, cfg: str, out_mcap: Path) -> list[tuple[str, st
     else:
         raise SystemExit(f"unknown layout {layout!r}: {' | '.join(LAYOUTS)}")
     return procs
-
-
-# ----------------------------------------------------------------------------------------- baselines
-def hop_baseline(stack: LocalStack, s: zenoh.Session, n: int = 2000, period_s: float | None = None) -> list[int]:
-    """One Zenoh hop (half an echo round trip), ns: back to back, or paced every ``period_s`` (the
-    hop after an idle gap, as a control loop sees it)."""
-    if "echo" not in stack.procs:
-        stack.spawn("echo", "bench.echo", [stack.endpoint], connect=False)
-        wait_services(s, ["right"], ("bench_echo",), timeout_s=30)
-    got = threading.Event()
-    lat: list[int] = []
-    t0 = [0]
-
-    def on_pong(_sample) -> None:
-        lat.append((time.perf_counter_ns() - t0[0]) // 2)
-        got.set()
-
-    sub = s.declare_subscriber("bench/pong", on_pong)
-    pub = s.declare_publisher("bench/ping", congestion_control=zenoh.CongestionControl.BLOCK,
-                              priority=zenoh.Priority.REAL_TIME, express=True)
-    payload = SensorSample(arm="right", seq=0, t_ns=0).encode()
-    pacer = Pacer()
-    deadline = time.monotonic_ns()
-    for i in range(200 + n):
-        if i == 200:
-            lat.clear()
-        got.clear()
-        t0[0] = time.perf_counter_ns()
-        pub.put(payload)
-        got.wait(1)
-        if period_s is not None:
-            deadline = max(deadline + int(period_s * 1e9), time.monotonic_ns())
-            pacer.sleep_until(deadline)
-    sub.undeclare()
-    pub.undeclare()
-    return lat
 
 
 # ----------------------------------------------------------------------------------------- the loop
@@ -179,6 +143,7 @@ def timed(base: type[Backend]) -> type[Backend]:
         def __init__(self, *a, rec: dict, **kw):
             super().__init__(*a, **kw)
             self.rec = rec
+            self.physics = base is not FeedbackBackend
 
         def read(self) -> SensorSample:
             s = super().read()
@@ -187,6 +152,10 @@ def timed(base: type[Backend]) -> type[Backend]:
             return s
 
         def write(self, q_ref, dq_ref, hold) -> None:
+            self.rec["moved"][self.seq - 1] = not hold  # the cycle of the sample last read
+            if not self.physics:  # the ideal drives cost next to nothing: no clock syscalls around them
+                super().write(q_ref, dq_ref, hold)
+                return
             t = time.thread_time_ns()
             super().write(q_ref, dq_ref, hold)
             self.rec["sim_cpu_ns"] += time.thread_time_ns() - t
@@ -210,6 +179,41 @@ class TimedLoop(ArmLoop):
         super()._on_reference(ref)
 
 
+def new_rec(on_read) -> dict:
+    """One arm's timestamps and counts as the Timed backend and TimedLoop fill them."""
+    return {"sent": {}, "arrived": {}, "mode": {}, "moved": {}, "sim_cpu_ns": 0, "on_read": on_read}
+
+
+def bench_sensor_io(stack: LocalStack, cfg_path: str, dt: float, arms: Sequence[tuple[str, type, type, dict]],
+                    hosted: tuple[str, ...] = (), out_mcap: Path | None = None
+                    ) -> tuple[Host, ComponentHost, list[ArmLoop]]:
+    """The bench process as sensor_io: one ``loop_cls`` (an ArmLoop) per (arm, backend class, loop class,
+    rec), a reference timeout of one period, the re-arm wired to its guards, and the components
+    ``hosted`` beside it (the IN_PROCESS layouts: e.g. ``exo run sensor_io estimator reference``); the
+    host is ready and started, the loops are not."""
+    dep = load_config(cfg_path)
+    host = Host(zenoh.open(zenoh_config(mode="peer", connect=[stack.endpoint])))
+    node = host.port("sensor_io", [a for a, *_ in arms])
+    loops: list[ArmLoop] = []
+    for arm, base, loop_cls, rec in arms:
+        loops.append(loop_cls(node, timed(base)(arm, dep.arm(arm), rec=rec), speed=1.0, ref_timeout_s=dt))
+    node.on_estop(lambda e: [lp.on_estop(e) for lp in loops])  # the re-arm reaches sensor_io's guard too
+    args = argparse.Namespace(config=cfg_path, out=str(out_mcap), meta=None, rx=None, view=False,
+                              hosted=("sensor_io", *hosted))
+    for name in hosted:
+        host.add(component_class(name), dep, list(ARMS), args)
+    host.ready()
+    host.start()
+    return host, node, loops
+
+
+def start_loops(loops: list[ArmLoop], stop: threading.Event) -> list[threading.Thread]:
+    threads = [threading.Thread(target=lp.run, args=(stop,), name=f"sensor_io-{lp.arm}", daemon=True) for lp in loops]
+    for t in threads:
+        t.start()
+    return threads
+
+
 def cpu_seconds(procs: dict[str, psutil.Process]) -> dict[str, float]:
     out = {}
     for name, p in procs.items():
@@ -227,7 +231,6 @@ def run_loop(stack: LocalStack, s: zenoh.Session, cfg_path: str, rate_hz: float,
     warm = int(WARMUP_S * rate_hz)
     n = int(seconds * rate_hz)
     end_seq = warm + n
-    dep = load_config(cfg_path)
     stop = threading.Event()
     procs = {"sensor_io(bench)": psutil.Process()}
     procs.update({name: psutil.Process(p.pid) for name, p in stack.procs.items() if name != "echo"})
@@ -251,24 +254,12 @@ def run_loop(stack: LocalStack, s: zenoh.Session, cfg_path: str, rate_hz: float,
         elif seq > end_seq + int(0.1 * rate_hz):
             stop.set()
 
-    host = Host(zenoh.open(zenoh_config(mode="peer", connect=[stack.endpoint])))
-    node = host.port("sensor_io", list(ARMS))
-    loops = []
     for arm in ARMS:
-        recs[arm] = {"sent": {}, "arrived": {}, "mode": {}, "sim_cpu_ns": 0, "on_read": on_read}
-        b = timed(ARM_MODELS[arm_model])(arm, dep.arm(arm), rec=recs[arm])
-        loops.append(TimedLoop(node, b, speed=1.0, ref_timeout_s=dt))
-    node.on_estop(lambda e: [lp.on_estop(e) for lp in loops])  # the re-arm reaches sensor_io's guard too
-    args = argparse.Namespace(config=cfg_path, out=str(out_mcap), meta=None, rx=None, view=False,
-                              hosted=("sensor_io", *hosted))
-    for name in hosted:  # the components hosted beside sensor_io (IN_PROCESS layouts)
-        host.add(component_class(name), dep, list(ARMS), args)
-    host.ready()
-    host.start()
+        recs[arm] = new_rec(on_read)
+    host, node, loops = bench_sensor_io(stack, cfg_path, dt, [(arm, ARM_MODELS[arm_model], TimedLoop, recs[arm])
+                                                              for arm in ARMS], hosted, out_mcap)
     estop = s.declare_publisher(keys.ESTOP)  # from another session: the components hosted here hear it
-    threads = [threading.Thread(target=lp.run, args=(stop,), name=f"sensor_io-{lp.arm}", daemon=True) for lp in loops]
-    for t in threads:
-        t.start()
+    threads = start_loops(loops, stop)
     # arm both references during the warm-up (they start in hold); re-arm (counted) until the window
     # starts if a start-up hiccup made one hold; inside the window nothing is re-armed: a hold shows
     rearms = 0
@@ -304,7 +295,9 @@ def run_loop(stack: LocalStack, s: zenoh.Session, cfg_path: str, rate_hz: float,
             if t_r is not None and t_s is not None:
                 lat.append(t_r - t_s)
             adm += r["mode"].get(seq) == "admittance"
-        out["arms"][arm] = dict(stats_us(lat), missed=missed, missed_fraction=missed / n, admittance_fraction=adm / n)
+        moved = sum(bool(r["moved"].get(seq)) for seq in range(warm, end_seq))
+        out["arms"][arm] = dict(stats_us(lat), missed=missed, missed_fraction=missed / n, admittance_fraction=adm / n,
+                                moved_fraction=moved / n)
     return out
 
 
@@ -312,22 +305,16 @@ def measure(layout: str, rate: float, seconds: float, log_root: Path, arm_model:
     with tempfile.TemporaryDirectory(prefix="exo-bench-loop-") as tmp:
         cfg = Path(tmp) / "loop.toml"
         cfg.write_text(f"[loop]\nrate_hz = {rate}\n")
-        st = LocalStack(log_root / f"loop_logs_{layout}_{int(rate)}")
-        st.log_dir.mkdir(parents=True, exist_ok=True)
+        st = start_stack(log_root / f"loop_logs_{layout}_{int(rate)}",
+                         layout_services(layout, str(cfg), Path(tmp) / "loop.mcap"))
         try:
-            st.spawn("router", "bench.router", [st.endpoint], connect=False)
-            _wait_port(st.endpoint)
-            for name, module, args in layout_services(layout, str(cfg), Path(tmp) / "loop.mcap"):
-                st.spawn(name, module, args)
             hosted = IN_PROCESS.get(layout, ())
             s = zenoh.open(zenoh_config(mode="peer", connect=[st.endpoint]))
             try:
                 remote = tuple(n for n in ("estimator", "reference", "recorder") if n not in hosted)
                 if remote:
                     wait_services(s, list(ARMS), remote, timeout_s=90)
-                hop = stats_us(hop_baseline(st, s))
-                hop_idle = stats_us(hop_baseline(st, s, n=min(2000, int(rate * 5)), period_s=1.0 / rate))
-                st.terminate("echo")
+                hop, hop_idle = hop_baselines(st, s, rate)
                 r = run_loop(st, s, str(cfg), rate, seconds, arm_model, hosted, Path(tmp) / "loop.mcap")
             finally:
                 s.close()
@@ -337,18 +324,6 @@ def measure(layout: str, rate: float, seconds: float, log_root: Path, arm_model:
     return r
 
 
-def _wait_port(endpoint: str, timeout_s: float = 30.0) -> None:
-    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            with socket.create_connection((host, int(port)), timeout=0.5):
-                return
-        except OSError:
-            time.sleep(0.05)  # polling a process-level condition (the router's port)
-    raise RuntimeError(f"router not listening on {endpoint}")
-
-
 def rows_of(run: dict) -> list[dict]:
     rows = []
     for arm in ARMS:
@@ -356,6 +331,7 @@ def rows_of(run: dict) -> list[dict]:
         rows.append({"layout": run["layout"], "rate_hz": int(run["rate_hz"]), "arm": arm, "cycles": run["cycles"],
                      "p50_us": a.get("p50_us"), "p99_us": a.get("p99_us"), "max_us": a.get("max_us"),
                      "missed_fraction": a["missed_fraction"], "admittance_fraction": a["admittance_fraction"],
+                     "moved_fraction": a["moved_fraction"],
                      "cpu_core_ms_per_cycle": run["cpu_core_ms_per_cycle"],
                      "cpu_sim_ms_per_cycle": run["cpu_sim_ms_per_cycle"],
                      "hop_p50_us": run["hop"]["p50_us"], "hop_idle_p50_us": run["hop_idle"]["p50_us"]})
@@ -376,7 +352,8 @@ def median_rows(groups: list[list[dict]]) -> list[dict]:
 
 
 COLS = ["layout", "rate_hz", "arm", "cycles", "p50_us", "p99_us", "max_us", "missed_fraction",
-        "admittance_fraction", "cpu_core_ms_per_cycle", "cpu_sim_ms_per_cycle", "hop_p50_us", "hop_idle_p50_us"]
+        "admittance_fraction", "moved_fraction", "cpu_core_ms_per_cycle", "cpu_sim_ms_per_cycle", "hop_p50_us",
+        "hop_idle_p50_us"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -391,6 +368,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=1, help="runs per (layout, rate); rows are their medians")
     ap.add_argument("--out", default=str(RESULTS / "loop.json"))
     args = ap.parse_args(argv)
+    # sensor_io's guard logs every latch; a loaded machine latches often (missed cycles): counted instead
+    logging.getLogger("exo.sensor_io.guard").setLevel(logging.ERROR)
     runs, groups = [], []
     for rep in range(max(1, args.repeat)):
         rows = []

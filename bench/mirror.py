@@ -37,18 +37,26 @@ import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.common import RESULTS, print_table, save_to, stats_us  # noqa: E402
-from bench.loop import FeedbackBackend, TimedLoop, _wait_port, cpu_seconds, hop_baseline, median_rows, timed  # noqa: E402
+from bench.common import RESULTS, hop_baselines, print_table, save_to, start_stack, stats_us  # noqa: E402
+from bench.loop import (  # noqa: E402
+    IN_PROCESS,
+    FeedbackBackend,
+    TimedLoop,
+    bench_sensor_io,
+    cpu_seconds,
+    median_rows,
+    new_rec,
+    start_loops,
+)
 from exo_runtime.discovery import wait_services  # noqa: E402
-from exo_runtime.host import Host  # noqa: E402
 from exo_runtime.launcher import LocalStack  # noqa: E402
 from exo_runtime.session import zenoh_config  # noqa: E402
 from exo_ul8 import ARMS, N_JOINTS, SENSORS, keys  # noqa: E402
-from exo_ul8.config import load_config  # noqa: E402
 from exo_ul8.messages import EStop, JointReference, SensorSample  # noqa: E402
 from exo_ul8.protocol import start_posture  # noqa: E402
 
 LEADER, FOLLOWER = "left", "right"
+LAYOUTS = ("separate", "composed", *IN_PROCESS)
 STEP_RAD = 1e-7  #: leader motion per cycle on every joint: its pose names its seq
 WARMUP_S = 3.0  #: arming and engagement before the measured window
 
@@ -75,11 +83,11 @@ class FollowerBackend(FeedbackBackend):
     PUSH_N = 0.0  #: no force on the follower: it tracks the leader
 
 
-def run_mirror(stack: LocalStack, cfg_path: str, rate_hz: float, seconds: float) -> dict:
+def run_mirror(stack: LocalStack, s: zenoh.Session, cfg_path: str, rate_hz: float, seconds: float,
+               hosted: tuple[str, ...] = (), out_mcap: Path | None = None) -> dict:
     dt = 1.0 / rate_hz
     warm, n = int(WARMUP_S * rate_hz), int(seconds * rate_hz)
     end_seq = warm + n
-    dep = load_config(cfg_path)
     stop = threading.Event()
     procs = {"sensor_io(bench)": psutil.Process()}
     procs.update({name: psutil.Process(p.pid) for name, p in stack.procs.items() if name != "echo"})
@@ -114,22 +122,16 @@ def run_mirror(stack: LocalStack, cfg_path: str, rate_hz: float, seconds: float)
                         unidentified[0] += 1
             super()._on_reference(ref)
 
-    host = Host(zenoh.open(zenoh_config(mode="peer", connect=[stack.endpoint])))
-    node = host.port("sensor_io", list(ARMS))
-    loops = []
-    for arm, base, loop_cls in ((LEADER, LeaderBackend, TimedLoop), (FOLLOWER, FollowerBackend, FollowerLoop)):
-        recs[arm] = {"sent": {}, "arrived": {}, "mode": {}, "sim_cpu_ns": 0, "on_read": on_read}
-        loops.append(loop_cls(node, timed(base)(arm, dep.arm(arm), rec=recs[arm]), speed=1.0, ref_timeout_s=dt))
-    host.ready()
-    estop = host.session.declare_publisher(keys.ESTOP)
-    threads = [threading.Thread(target=lp.run, args=(stop,), name=f"sensor_io-{lp.arm}", daemon=True) for lp in loops]
-    for t in threads:
-        t.start()
+    recs[LEADER], recs[FOLLOWER] = new_rec(on_read), new_rec(on_read)
+    arms = [(LEADER, LeaderBackend, TimedLoop, recs[LEADER]), (FOLLOWER, FollowerBackend, FollowerLoop, recs[FOLLOWER])]
+    host, node, loops = bench_sensor_io(stack, cfg_path, dt, arms, hosted, out_mcap)
+    estop = s.declare_publisher(keys.ESTOP)  # from another session: the components hosted here hear it
+    threads = start_loops(loops, stop)
     rearms = 0
     want = {LEADER: "admittance", FOLLOWER: "mirror"}
     while "t0" not in window and not stop.is_set():
         modes = {a: (recs[a]["mode"][max(recs[a]["mode"])] if recs[a]["mode"] else None) for a in ARMS}
-        if any(m == "hold" or m is None for m in modes.values()):
+        if any(m == "hold" or m is None for m in modes.values()) or not all(lp.guard.armed for lp in loops):
             estop.put(EStop(arm="both", seq=0, t_ns=0, engaged=False, source="bench").encode())
             rearms += 1
         time.sleep(0.1)  # the bench's arming cadence, not a synchronisation
@@ -166,26 +168,26 @@ def measure(rate: float, seconds: float, layout: str = "separate") -> dict:
         cfg.write_text(f'[loop]\nrate_hz = {rate}\n\n[mirror]\nleader = "{LEADER}"\nassist = 1.0\n'
                        f"stiffness = [{', '.join([str(rate)] * 7)}]\n\n"
                        f'[{FOLLOWER}.reference]\nmode = "mirror"\n')
-        st = LocalStack(RESULTS / f"mirror_logs_{int(rate)}")
-        st.log_dir.mkdir(parents=True, exist_ok=True)
+        mcap = Path(tmp) / "mirror.mcap"
+        common = ["--config", str(cfg), "--arm", "both"]
+        hosted = IN_PROCESS.get(layout, ())
+        procs = [] if "recorder" in hosted else [("recorder", "services.recorder", [*common, "--out", str(mcap)])]
+        if layout == "composed":  # the launcher's: exo run estimator reference mirror --arm both
+            procs.append(("control", "exo_runtime.run", ["estimator", "reference", "mirror", *common]))
+        elif layout == "separate":
+            procs += [(name, f"services.{name}", common) for name in ("estimator", "reference", "mirror")]
+        elif not hosted:
+            raise SystemExit(f"unknown layout {layout!r}: {' | '.join(LAYOUTS)}")
+        hosted = (*hosted[:2], "mirror", *hosted[2:]) if hosted else ()  # sensor_io + control (+ recorder)
+        st = start_stack(RESULTS / f"mirror_logs_{layout}_{int(rate)}", procs)
         try:
-            st.spawn("router", "bench.router", [st.endpoint], connect=False)
-            _wait_port(st.endpoint)
-            st.spawn("recorder", "services.recorder",
-                     ["--config", str(cfg), "--arm", "both", "--out", str(Path(tmp) / "mirror.mcap")])
-            if layout == "composed":  # the launcher's: exo run estimator reference mirror --arm both
-                st.spawn("control", "exo_runtime.run",
-                         ["estimator", "reference", "mirror", "--config", str(cfg), "--arm", "both"])
-            else:
-                for name in ("estimator", "reference", "mirror"):
-                    st.spawn(name, f"services.{name}", ["--config", str(cfg), "--arm", "both"])
             s = zenoh.open(zenoh_config(mode="peer", connect=[st.endpoint]))
             try:
-                wait_services(s, [LEADER, FOLLOWER], ("estimator", "reference", "mirror", "recorder"), timeout_s=90)
-                hop = stats_us(hop_baseline(st, s))
-                hop_idle = stats_us(hop_baseline(st, s, n=min(2000, int(rate * 5)), period_s=1.0 / rate))
-                st.terminate("echo")
-                r = run_mirror(st, str(cfg), rate, seconds)
+                remote = tuple(x for x in ("estimator", "reference", "mirror", "recorder") if x not in hosted)
+                if remote:
+                    wait_services(s, [LEADER, FOLLOWER], remote, timeout_s=90)
+                hop, hop_idle = hop_baselines(st, s, rate)
+                r = run_mirror(st, s, str(cfg), rate, seconds, hosted, mcap)
             finally:
                 s.close()
         finally:
@@ -217,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--rates", default="1000")
-    ap.add_argument("--layouts", default="separate,composed", help="separate | composed, comma-separated")
+    ap.add_argument("--layouts", default="separate,composed", help=" | ".join(LAYOUTS) + ", comma-separated")
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--out", default=str(RESULTS / "mirror.json"))
     args = ap.parse_args(argv)

@@ -39,6 +39,17 @@ owns everything a service needs once per process, whatever it hosts:
 Threads of a composed process: Zenoh's callback threads run the subscriptions (decode, then the
 handler chain), one ``host-status`` thread publishes Status, and components may run their own (the
 sensor_io cycle per arm, the mirror's watchdog, the recorder's flusher).
+
+sensor_io hosted with the control components (the launcher's ``composed-io`` / ``composed-all``): its
+sample's put runs the whole chain (the recorder's append, the reference's join, the estimator, the
+torque's put, the reference's cycle, the reference's put into sensor_io's own checked decode and guard)
+in sensor_io's cycle thread, one callback chain per cycle as a ros2_control controller manager runs
+read, update, write. A reference that comes back after the cycle's timeout is a missed reference
+(``ArmLoop``), as one late over the network. Handing the chain to a thread of its own instead costs
+two GIL hand-overs per arm and cycle: 1.70 instead of 1.05 core-ms per dual-arm cycle at 1 kHz
+(``bench/loop.py --layouts composed-all``, same session), so it is not done; a chain that never
+returns stalls that arm's cycle (the drives keep their last command; ``EXO_WATCHDOG`` ends a stalled
+process, docs/deploy.md).
 """
 
 from __future__ import annotations
@@ -255,6 +266,11 @@ class ComponentHost:
 
     def on_estop(self, handler: Callable[[EStop], None]) -> Input:
         return self.reads(keys.ESTOP, EStop, handler)
+
+    def on_heartbeat(self, fn: Callable[[], None]) -> None:
+        """Call ``fn()`` after every round of the host's status thread (1 Hz by default): a component's
+        own health check (sensor_io: a stalled cycle)."""
+        self._host.heartbeat_hooks.append(fn)
 
     def serve_config(self, arm: str, get: Callable[[], dict], change: Callable[[dict], dict]) -> None:
         """Answer gets on ``exo/{arm}/{service}/config``: no payload -> the effective config; a msgpack

@@ -46,6 +46,15 @@ from services.sensor_io.pacing import Pacer
 
 log = logging.getLogger(__name__)
 SIM_LOCKSTEP_TIMEOUT_S = 0.25
+#: a running arm loop that starts no cycle for this long (s) is stalled: the component faults (hold on
+#: every arm, Status fault/cycle_stalled; EXO_WATCHDOG then ends the process, which restarts in hold).
+#: A cycle waits at most one timeout for its reference, so only a stuck backend call or a chain that
+#: never returns (sensor_io hosted with the control components) gets here
+CYCLE_STALL_S = 2.0
+
+
+class CycleStalled(ExoError):
+    """An arm's cycle has not advanced for CYCLE_STALL_S."""
 TARE_KEY = "sensor_io.tare"
 TARE_SAMPLES_KEY = "sensor_io.tare_samples"
 TARE_DEFAULT_SAMPLES = 100
@@ -111,6 +120,8 @@ class ArmLoop:
         self.pending_tare: TareRequest | None = None
         self.holding = True  #: the last cycle's write was a hold
         self.running = threading.Event()  #: set while the cycle runs (after backend.start)
+        self.cycle_ns = time.monotonic_ns()  #: when the newest cycle started (monotonic ns)
+        self.in_operation = False  #: a fault reset or a tare runs (cycles of their own, however long)
         self.failed: BaseException | None = None
         one_arm = len(host.arms) == 1
         self._counter_prefix = f"{backend.name}." if one_arm else f"{backend.name}.{self.arm}."
@@ -256,6 +267,7 @@ class ArmLoop:
             self.node.set_state(self.arm, "fault", "start_failed", str(e))
             stop.set()
             return
+        self.cycle_ns = time.monotonic_ns()
         self.running.set()
         try:
             self._cycle(stop)
@@ -281,6 +293,7 @@ class ArmLoop:
         t0_ns = None
         n = 0
         while not stop.is_set():
+            self.cycle_ns = time.monotonic_ns()
             with self.cfg_lock:
                 cues, self.cues = self.cues, []
                 new_cfg, self.pending_cfg = self.pending_cfg, None
@@ -290,7 +303,12 @@ class ArmLoop:
             if new_cfg is not None:
                 b.apply_config(new_cfg)
             if operations:
-                self._service_operations()
+                self.in_operation = True
+                try:
+                    self._service_operations()
+                finally:
+                    self.in_operation = False
+                    self.cycle_ns = time.monotonic_ns()
             sample = b.read()
             if t0_ns is None:
                 t0_ns = sample.t_ns
@@ -417,6 +435,8 @@ class SensorIOComponent(Component):
             host.serve_config(arm, self.loops[arm].config_dict, self.loops[arm].on_config_change)
         host.reads(keys.CUE, Cue, self._on_cue)
         host.on_estop(self._on_estop)
+        self.stall_s = CYCLE_STALL_S
+        host.on_heartbeat(self._check_cycles)
 
     @classmethod
     def add_args(cls, p: argparse.ArgumentParser) -> None:
@@ -462,6 +482,20 @@ class SensorIOComponent(Component):
             self.threads.append(t)
         log.info("sensor_io cycling for %s (backend %s, speed %s)", list(self.loops),
                  ", ".join(sorted({lp.backend.name for lp in self.loops.values()})), getattr(self.args, "speed", 1.0))
+
+    def _check_cycles(self) -> None:
+        """On the host's heartbeat (its status thread): a running loop whose cycle stopped faults the
+        component (see CYCLE_STALL_S)."""
+        now = time.monotonic_ns()
+        for arm, lp in self.loops.items():
+            idle_s = (now - lp.cycle_ns) / 1e9
+            # a cycle lasts at most its pacing period (slow --speed) plus its reference timeout
+            period_s = lp.backend.cfg.dt / lp.speed if lp.speed > 0 else 0.0
+            limit_s = max(self.stall_s, 3.0 * (period_s + lp._timeout()))
+            if lp.running.is_set() and not lp.in_operation and idle_s > limit_s and self.host.faulted is None:
+                self.host.fault(f"{keys.sensors(arm)} cycle", CycleStalled(
+                    f"{arm}: no cycle for {idle_s:.1f} s (a backend call or a hosted component's handler does not "
+                    "return)"))
 
     @property
     def failed(self) -> bool:

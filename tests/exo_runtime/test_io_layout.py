@@ -136,3 +136,54 @@ def test_a_reference_produced_within_the_put_but_after_the_timeout_is_a_missed_r
     assert late.get("guard:stale_reference", 0) >= 1  # ... and the guard holds on a stale stream
     in_time = _run_cycles(session_factory, ref_timeout_s=30.0)
     assert in_time.get("late_reference", 0) == 0 and in_time.get("missed_reference", 0) == 0, in_time
+
+
+def test_the_launcher_hosts_sensor_io_in_control_in_the_io_layouts(tmp_path):
+    from exo_runtime.launcher import can_trial_services, default_services
+
+    mcap = tmp_path / "t.mcap"
+    io = default_services("deploy/config/default.toml", "both", 0.0, mcap, layout="composed-io")
+    assert [n for n, _m, _a in io] == ["recorder", "control"]
+    _n, module, argv = io[1]
+    assert module == "exo_runtime.run" and argv[:3] == ["sensor_io", "estimator", "reference"]
+    assert argv[argv.index("--backend") + 1] == "sim" and "--out" not in argv
+    every = default_services(None, "right", 1.0, mcap, mirror=True, layout="composed-all")
+    assert [(n, a[:5]) for n, _m, a in every] == [("control", ["sensor_io", "estimator", "reference", "mirror",
+                                                               "recorder"])]
+    assert every[0][2][every[0][2].index("--out") + 1] == str(mcap)
+    can = can_trial_services("deploy/config/can_sim.toml", "right", 0.0, mcap, layout="composed-io")
+    control = dict((n, a) for n, _m, a in can)["control"]
+    assert control[control.index("--backend") + 1] == "can" and control[control.index("--speed") + 1] == "0"
+    assert "can_sim" in control[control.index("--wait-for") + 1].split(",")
+
+
+def test_a_chain_that_never_returns_faults_sensor_io_which_then_holds(session_factory):
+    """A hosted handler stuck inside sensor_io's put stops that arm's cycle: on the host's heartbeat the
+    component faults (Status fault on every arm, latched, e-stop set: it holds when it runs again)."""
+    dep = load_config("deploy/config/default.toml")
+    host = Host(session_factory(), status_hz=20.0)
+    release = threading.Event()
+    args = argparse.Namespace(backend="sim", speed=0.0, replay_file=None, wait_for="", hosted=("sensor_io",))
+    try:
+        io = host.add(SensorIOComponent, dep, [ARM], args)
+        io.stall_s = 0.2  # type: ignore[attr-defined]
+        port = host.port("reference", [ARM])
+        out = port.writes(keys.reference(ARM), JointReference)
+
+        def answer(s: SensorSample) -> None:
+            if s.seq >= 5:
+                release.wait(WAIT_S)  # stuck (until the test ends)
+            out.put(JointReference(arm=ARM, seq=s.seq, t_ns=s.t_ns, mode="hold", q_ref=np.array(s.q, float),
+                                   dq_ref=np.zeros(7)))
+
+        port.reads(keys.sensors(ARM), SensorSample, answer, arm=ARM)
+        host.ready()
+        host.start()
+        ch = host.components["sensor_io"]
+        assert _until(lambda: ch.faulted is not None), dict(ch.counters)
+        assert "CycleStalled" in ch.faulted[1] and ch.state[ARM][0] == "fault", (ch.faulted, ch.state)
+        assert io.loops[ARM].estop  # type: ignore[attr-defined]
+        assert ch.counters["published"] == 5  # seq 0..4: the put of seq 5 never returned
+    finally:
+        release.set()
+        host.close()
