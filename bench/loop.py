@@ -23,12 +23,18 @@ back (``hop_p50_us``) and paced at the loop's rate, i.e. after an idle gap of on
 
 Layouts (``--layouts``, as the launcher's ``--layout``): ``separate`` (one process per service, each
 serving both arms), ``composed`` (``exo run estimator reference --arm both``: one process, in-process
-delivery, one callback chain per sample), ``composed-per-arm`` (one such process per arm), and
-``per-arm`` (one process per service and arm).
+delivery, one callback chain per sample), ``composed-per-arm`` (one such process per arm),
+``per-arm`` (one process per service and arm), ``composed-io`` (the estimator and reference hosted in
+the bench process beside sensor_io, as ``exo run sensor_io estimator reference``: the chain runs in
+sensor_io's cycle thread; the recorder apart) and ``composed-all`` (the recorder hosted there too).
+
+sensor_io's guard is armed by the bench's re-arm like the references (``moved_fraction``: the measured
+cycles in which the guard moved the arm; a guard that latched on a missed cycle holds until the next
+arm, and the bench re-arms only during the warm-up).
 
 Output: a table and ``--out`` (default bench/results/loop.json): ``{"rows": [{"layout", "rate_hz",
 "arm", "cycles", "p50_us", "p99_us", "max_us", "missed_fraction", "admittance_fraction",
-"cpu_core_ms_per_cycle", "hop_p50_us", "hop_idle_p50_us", ...}], "runs": [...]}``. With
+"moved_fraction", "cpu_core_ms_per_cycle", "hop_p50_us", "hop_idle_p50_us", ...}], "runs": [...]}``. With
 ``--repeat N`` every (layout, rate) is measured N times and the rows carry the medians (each run is
 kept under "runs"). A benchmark, not a test: nothing here asserts a time.
 """

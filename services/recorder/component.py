@@ -97,6 +97,12 @@ class RecorderComponent(Component):
         self.rx = getattr(args, "rx", None) or "callback"
         if self.rx not in ("ring", "callback"):
             raise RecordingError(f"rx must be 'ring' or 'callback', got {self.rx!r}")
+        others = [h for h in getattr(args, "hosted", ()) if h != self.service]
+        if self.rx == "ring" and others:
+            # the ring is a Zenoh subscriber of this session: the publications of the components hosted here
+            # never reach it (they are published for other processes only): they would be missing
+            raise RecordingError(f"--rx ring records only what arrives over Zenoh; hosted with {', '.join(others)} "
+                                 "use --rx callback (their messages are handed to the recorder directly)")
         self.out = output_path(args.out)
         self.out.parent.mkdir(parents=True, exist_ok=True)
         self.writer = writer = TrialWriter(self.out)

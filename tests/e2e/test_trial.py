@@ -4,6 +4,7 @@ simulated person, its recording, the report, and the replay of the recording."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -27,6 +28,8 @@ def trial(tmp_path_factory):
     out = tmp_path_factory.mktemp("trials")
     cmd = [sys.executable, "-m", "exo_runtime.cli", "trial", "--subjects", "S1", "--schemes", "A,B", "--targets", "2",
            "--speed", "0", "--familiarize-s", "2", "--rest-s", "1", "--out", str(out), "--id", "e2e"]
+    if os.environ.get("EXO_TEST_TRIAL_LAYOUT"):  # the same checks on another layout (e.g. composed-all), by hand
+        cmd += ["--layout", os.environ["EXO_TEST_TRIAL_LAYOUT"]]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return out / "e2e"

@@ -78,3 +78,19 @@ def test_a_recording_of_nothing_but_its_own_status_is_removed(tmp_path, session_
     finally:
         host.close()
     assert not path.exists()
+
+
+def test_a_ring_recorder_hosted_with_publishers_refuses_to_start(tmp_path, session_factory):
+    """The ring is a Zenoh subscriber of the host's session, which never gets the publications of the
+    components hosted with it: such a recording would miss them, so it refuses (callback mode gets them)."""
+    from exo_ul8.errors import RecordingError
+
+    host = Host(session_factory())
+    try:
+        with pytest.raises(RecordingError, match="rx ring"):
+            host.add(RecorderComponent, load_config(None), ["right"],
+                     argparse.Namespace(out=str(tmp_path / "r.mcap"), config=None, meta=None, rx="ring", view=False,
+                                        hosted=("sensor_io", "estimator", "reference", "recorder")))
+    finally:
+        host.close()
+    assert not (tmp_path / "r.mcap").exists()
