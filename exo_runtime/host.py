@@ -91,6 +91,10 @@ COMPONENTS: dict[str, str] = {
 #: the reverse order (consumers first, see Host._add_input)
 ORDER: tuple[str, ...] = tuple(COMPONENTS)
 
+#: the order components of one process are closed in: sensor_io first (its cycles end, the last one's
+#: chain included, while its devices still answer), the recorder last (it records up to the end)
+CLOSE_ORDER: tuple[str, ...] = ("sensor_io", "can_sim", "estimator", "mirror", "reference", "recorder")
+
 _REJECT_LOG_PERIOD_S = 1.0
 
 
@@ -694,11 +698,12 @@ class Host:
 
     # ---- shutdown
     def close(self) -> None:
-        """Close the components (reverse order), undeclare everything, close the session."""
+        """Close the components (:data:`CLOSE_ORDER`), undeclare everything, close the session."""
         if self._closed.is_set():
             return
         self.stop.set()
-        for ch in reversed(self._ordered()):
+        rank = {name: i for i, name in enumerate(CLOSE_ORDER)}
+        for ch in sorted(self.components.values(), key=lambda c: rank.get(c.service, len(rank) - 1)):
             if ch.component is not None:
                 try:
                     ch.component.close()

@@ -50,7 +50,7 @@ SIM_LOCKSTEP_TIMEOUT_S = 0.25
 #: every arm, Status fault/cycle_stalled; EXO_WATCHDOG then ends the process, which restarts in hold).
 #: A cycle waits at most one timeout for its reference, so only a stuck backend call or a chain that
 #: never returns (sensor_io hosted with the control components) gets here
-CYCLE_STALL_S = 2.0
+CYCLE_STALL_S = 5.0
 
 
 class CycleStalled(ExoError):

@@ -184,6 +184,12 @@ class ReferenceGuard:
             return self._hold(sample)
         if ref.mode == "hold":
             return self._hold(sample, q=ref.q_ref)
+        if not self.armed and self.code not in ("", "not_armed") and missed == 0:
+            # latched: the reference is refused either way and a new refusal only counts (its sentence would
+            # not replace the latch's first reason), so the full checks' sentence is not built (a guard
+            # holding under overload would otherwise spend ~50 µs per cycle on it)
+            self._count("guard:reference_refused" if not self._passes(sample, ref) else "refused_not_armed")
+            return self._hold(sample)
         why = self._check(sample, ref, missed)
         if why:
             self.latch("reference_refused", why)

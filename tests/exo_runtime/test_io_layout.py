@@ -166,7 +166,6 @@ def test_a_chain_that_never_returns_faults_sensor_io_which_then_holds(session_fa
     args = argparse.Namespace(backend="sim", speed=0.0, replay_file=None, wait_for="", hosted=("sensor_io",))
     try:
         io = host.add(SensorIOComponent, dep, [ARM], args)
-        io.stall_s = 0.2  # type: ignore[attr-defined]
         port = host.port("reference", [ARM])
         out = port.writes(keys.reference(ARM), JointReference)
 
@@ -180,6 +179,8 @@ def test_a_chain_that_never_returns_faults_sensor_io_which_then_holds(session_fa
         host.ready()
         host.start()
         ch = host.components["sensor_io"]
+        assert _until(lambda: ch.counters["published"] == 5)  # seq 0..4 went out; the put of seq 5 is stuck
+        io.stall_s = 0.2  # type: ignore[attr-defined]  # (instead of CYCLE_STALL_S, once the cycles before ran)
         assert _until(lambda: ch.faulted is not None), dict(ch.counters)
         assert "CycleStalled" in ch.faulted[1] and ch.state[ARM][0] == "fault", (ch.faulted, ch.state)
         assert io.loops[ARM].estop  # type: ignore[attr-defined]

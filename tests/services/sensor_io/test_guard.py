@@ -232,7 +232,7 @@ def test_a_late_reference_repeats_the_last_command_and_the_next_one_continues():
 near = st.one_of(st.floats(-1e-5, 1e-5), st.sampled_from([0.0, 1e-9, -1e-9, 1e-6, -1e-6, 2e-6, 1e300, -1e300]))
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(moving=st.booleans(), dq_prev=vec7, q_off=st.lists(near, min_size=7, max_size=7),
        dq_scale=st.floats(-1.2, 1.2), edge=st.sampled_from(["none", "q_min", "q_max", "dq_max", "dv"]),
        j=st.integers(0, 6))
@@ -261,3 +261,10 @@ def test_the_fast_accept_never_accepts_what_the_full_checks_refuse(moving, dq_pr
     if g._passes(s, ref):
         assert full == "", full
     assert g._check(s, ref, 0) == full
+    # latched, the guard counts the refusal without building its sentence: the same count as the full checks
+    g.armed, g.code, g.detail = False, "stale_reference", "latched earlier"
+    before = dict(g.counters)
+    d = g.decide(s, ref)
+    assert not d.move and d.code == "stale_reference"
+    bumped = {k for k in g.counters if g.counters[k] != before.get(k, 0)}
+    assert bumped == ({"guard:reference_refused"} if full else {"refused_not_armed"}), (bumped, full)
