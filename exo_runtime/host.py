@@ -39,6 +39,17 @@ owns everything a service needs once per process, whatever it hosts:
 Threads of a composed process: Zenoh's callback threads run the subscriptions (decode, then the
 handler chain), one ``host-status`` thread publishes Status, and components may run their own (the
 sensor_io cycle per arm, the mirror's watchdog, the recorder's flusher).
+
+sensor_io hosted with the control components (the launcher's ``composed-io`` / ``composed-all``): its
+sample's put runs the whole chain (the recorder's append, the reference's join, the estimator, the
+torque's put, the reference's cycle, the reference's put into sensor_io's own checked decode and guard)
+in sensor_io's cycle thread, one callback chain per cycle as a ros2_control controller manager runs
+read, update, write. A reference that comes back after the cycle's timeout is a missed reference
+(``ArmLoop``), as one late over the network. Handing the chain to a thread of its own instead costs
+two GIL hand-overs per arm and cycle: 1.70 instead of 1.05 core-ms per dual-arm cycle at 1 kHz
+(``bench/loop.py --layouts composed-all``, same session), so it is not done; a chain that never
+returns stalls that arm's cycle (the drives keep their last command; ``EXO_WATCHDOG`` ends a stalled
+process, docs/deploy.md).
 """
 
 from __future__ import annotations
@@ -76,9 +87,13 @@ COMPONENTS: dict[str, str] = {
     "recorder": "services.recorder.component:RecorderComponent",
 }
 #: the order components of one process are built in (data flow order), whatever the order on the
-#: command line; a Zenoh input read by several of them reaches them in the reverse order (consumers
-#: first, see Host._add_input)
+#: command line; an input read by several of them (from Zenoh or from a local writer) reaches them in
+#: the reverse order (consumers first, see Host._add_input)
 ORDER: tuple[str, ...] = tuple(COMPONENTS)
+
+#: the order components of one process are closed in: sensor_io first (its cycles end, the last one's
+#: chain included, while its devices still answer), the recorder last (it records up to the end)
+CLOSE_ORDER: tuple[str, ...] = ("sensor_io", "can_sim", "estimator", "mirror", "reference", "recorder")
 
 _REJECT_LOG_PERIOD_S = 1.0
 
@@ -255,6 +270,11 @@ class ComponentHost:
 
     def on_estop(self, handler: Callable[[EStop], None]) -> Input:
         return self.reads(keys.ESTOP, EStop, handler)
+
+    def on_heartbeat(self, fn: Callable[[], None]) -> None:
+        """Call ``fn()`` after every round of the host's status thread (1 Hz by default): a component's
+        own health check (sensor_io: a stalled cycle)."""
+        self._host.heartbeat_hooks.append(fn)
 
     def serve_config(self, arm: str, get: Callable[[], dict], change: Callable[[dict], dict]) -> None:
         """Answer gets on ``exo/{arm}/{service}/config``: no payload -> the effective config; a msgpack
@@ -476,9 +496,12 @@ class Host:
         return out
 
     def _local_readers(self, out: Output) -> tuple[Input, ...]:
+        """The readers of ``out`` in this process, consumers of the next stage first (as for a Zenoh
+        input, see _add_input: sensor_io hosted with the estimator and the reference hands its sample
+        to the reference before the estimator answers it)."""
         ke = zenoh.KeyExpr(out.key)
         readers = []
-        for ch in self._ordered():
+        for ch in reversed(self._ordered()):
             for inp in ch.inputs:
                 if ch is out._owner and not inp.raw:
                     continue  # a component never gets its own messages back (a recorder records its own Status)
@@ -675,11 +698,12 @@ class Host:
 
     # ---- shutdown
     def close(self) -> None:
-        """Close the components (reverse order), undeclare everything, close the session."""
+        """Close the components (:data:`CLOSE_ORDER`), undeclare everything, close the session."""
         if self._closed.is_set():
             return
         self.stop.set()
-        for ch in reversed(self._ordered()):
+        rank = {name: i for i, name in enumerate(CLOSE_ORDER)}
+        for ch in sorted(self.components.values(), key=lambda c: rank.get(c.service, len(rank) - 1)):
             if ch.component is not None:
                 try:
                     ch.component.close()
