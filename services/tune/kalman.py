@@ -161,6 +161,25 @@ class KalmanTuning:
         return head + q + "".join(f"r_{s} = {fmt(rs[s])}\n" for s in SENSOR_REACH)
 
 
+def _whiteness(u: np.ndarray) -> tuple[int, int, float]:
+    """Whiteness of each column of ``u`` (innovations, one row per sample), centred: how many of its
+    lag-1..WHITENESS_LAGS autocorrelations lie inside the 95 % band of white noise, of how many, and the
+    largest |rho|; (0, 0, 0.0) for fewer than 4 x WHITENESS_LAGS rows."""
+    u = u - u.mean(axis=0)
+    n = u.shape[0]
+    if n <= 4 * WHITENESS_LAGS:
+        return 0, 0, 0.0
+    var = (u * u).sum(axis=0)
+    band = 1.96 / np.sqrt(n)
+    inside = total = 0
+    largest = 0.0
+    for j in range(1, WHITENESS_LAGS + 1):
+        rho = (u[j:] * u[:-j]).sum(axis=0) / np.where(var > 0, var, 1.0)
+        inside += int(np.sum(np.abs(rho) <= band))
+        total += rho.size
+        largest = max(largest, float(np.max(np.abs(rho))))
+    return inside, total, largest
+
 def paper_model(dt: float) -> LinearModel:
     """Scheme B's model (eq. 8, 10): A = I7, C = H (15, 7), Qw = Δt diag(q), R = diag(r)."""
     n = H_MEAS.shape[1]
@@ -283,17 +302,8 @@ def check_filter(z_segments: Sequence[np.ndarray], q: np.ndarray, r: np.ndarray,
         total_ch += ch.size
         cross += en.T @ en
         n_cross += en.shape[0]
-        u = e @ W.T
-        u = u - u.mean(axis=0)
-        N = u.shape[0]
-        if N > 4 * WHITENESS_LAGS:
-            var = (u * u).sum(axis=0)
-            band = 1.96 / np.sqrt(N)
-            for j in range(1, WHITENESS_LAGS + 1):
-                rho = (u[j:] * u[:-j]).sum(axis=0) / np.where(var > 0, var, 1.0)
-                inside_ac += int(np.sum(np.abs(rho) <= band))
-                total_ac += rho.size
-                max_ac = max(max_ac, float(np.max(np.abs(rho))))
+        a_in, a_tot, a_max = _whiteness(e @ W.T)
+        inside_ac, total_ac, max_ac = inside_ac + a_in, total_ac + a_tot, max(max_ac, a_max)
     nw = np.array(nis_w)
     mean = float(np.concatenate(nis_all).mean() / p_ch) if nis_all else float("nan")
     rest = moving = max_cc = float("nan")
@@ -635,16 +645,8 @@ def check_filter_core(z_segments: Sequence[np.ndarray], jac_segments: Sequence[n
         total_ch += ch.size
         cross += en.T @ en
         n_cross += en.shape[0]
-        uu = u - u.mean(axis=0)
-        n = uu.shape[0]
-        if n > 4 * WHITENESS_LAGS:
-            var = (uu * uu).sum(axis=0)
-            band = 1.96 / np.sqrt(n)
-            for j in range(1, WHITENESS_LAGS + 1):
-                rho = (uu[j:] * uu[:-j]).sum(axis=0) / np.where(var > 0, var, 1.0)
-                inside_ac += int(np.sum(np.abs(rho) <= band))
-                total_ac += rho.size
-                max_ac = max(max_ac, float(np.max(np.abs(rho))))
+        a_in, a_tot, a_max = _whiteness(u)
+        inside_ac, total_ac, max_ac = inside_ac + a_in, total_ac + a_tot, max(max_ac, a_max)
     nw_a = np.array(nis_w)
     mean = float(np.concatenate(nis_all).mean() / p_ch) if nis_all else float("nan")
     rest = moving = max_cc = float("nan")
