@@ -3,6 +3,7 @@ file), iterating decoded contract messages of given keys, topic counts."""
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -11,6 +12,8 @@ from mcap.stream_reader import MAGIC_SIZE
 
 from exo_ul8.errors import DecodeError, RecordingError
 from exo_ul8.messages import message_type_for_key
+
+log = logging.getLogger(__name__)
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _UNSEEN: object = object()
@@ -72,6 +75,20 @@ def iter_decoded(path: str | Path, topics: list[str] | None = None, counters: di
                 counters["rejected"] = counters.get("rejected", 0) + 1
             continue
         yield topic, msg, log_time
+
+
+def metadata_of(path: str | Path, name: str) -> dict[str, str] | None:
+    """The first MCAP Metadata record called ``name`` (str -> str), or None (also for a file without an
+    index: a recording cut by a crash keeps its messages readable and is read without its metadata here)."""
+    p = check_mcap(path)
+    with open(p, "rb") as f:
+        try:
+            for m in make_reader(f).iter_metadata():
+                if m.name == name:
+                    return dict(m.metadata)
+        except Exception as e:
+            log.debug("metadata of %s: %s", p, e)
+    return None
 
 
 def topics_of(path: str | Path) -> dict[str, int]:

@@ -32,6 +32,8 @@ import msgpack
 import zenoh
 
 from exo_runtime.host import Component, ComponentHost
+from exo_runtime.numerics import METADATA_NAME as NUMERICS
+from exo_runtime.numerics import numerics
 from exo_ul8 import ARMS, keys
 from exo_ul8.errors import DecodeError, RecordingError
 from exo_ul8.messages import Cue
@@ -109,6 +111,7 @@ class RecorderComponent(Component):
         try:
             for arm in ARMS:
                 writer.add_config(arm, dep.arm(arm).to_dict(), source=getattr(args, "config", None) or "<defaults>")
+            writer.add_metadata(NUMERICS, numerics())  # which BLAS kernel this host computes with
             if getattr(args, "meta", None):
                 writer.add_metadata("trial", {str(k): str(v) for k, v in json.loads(args.meta).items()})
             writer.add_urdfs()

@@ -34,7 +34,9 @@ from typing import Any
 
 import msgpack
 
-from exo_analysis.recording import iter_decoded, iter_raw, topics_of
+from exo_analysis.recording import iter_decoded, iter_raw, metadata_of, topics_of
+from exo_runtime.numerics import METADATA_NAME as NUMERICS
+from exo_runtime.numerics import kernel_mismatch, numerics
 from exo_ul8 import ARMS, keys
 from exo_ul8.config import load_config
 from exo_ul8.errors import DecodeError, ExoError, RecordingError
@@ -234,6 +236,10 @@ def replay(in_path: str | Path, config_path: str | Path | None, out_path: str | 
         raise RecordingError(f"{str(in_path)!r} holds no sensor samples (no exo/right/sensors or exo/left/sensors)")
     schedule: dict[str, dict[int, list]] = {a: {} for a in ARMS} if scheme is not None else _schedule(in_path, counts)
     present = [a for a in ARMS if keys.sensors(a) in counts]
+    here = numerics()
+    why = kernel_mismatch(metadata_of(in_path, NUMERICS) or {}, here)
+    if why:
+        log.warning("replay: %s", why)
 
     def make(arm: str) -> ArmReplay:
         sch = {k: tuple(v) for k, v in schedule[arm].items()} or None
@@ -241,17 +247,18 @@ def replay(in_path: str | Path, config_path: str | Path | None, out_path: str | 
 
     if _jobs(jobs, present) == 2:
         try:
-            return _replay_parallel(in_path, out_path, present, make, n_sensors, progress)
+            return _replay_parallel(in_path, out_path, present, make, n_sensors, progress, here)
         except _ArmMismatch as e:
             log.warning("replay: %s: running both arms in one process", e)
-    return _replay_serial(in_path, out_path, present, make, n_sensors, progress)
+    return _replay_serial(in_path, out_path, present, make, n_sensors, progress, here)
 
 
 class _Out:
     """The output file and the per-key counts; records go out in batches, in the order they are added."""
 
-    def __init__(self, out_path: str | Path):
+    def __init__(self, out_path: str | Path, numerics_here: dict[str, str]):
         self.writer = TrialWriter(str(out_path))
+        self.writer.add_metadata(NUMERICS, numerics_here)  # what this replay computed with
         self.written: Counter = Counter()
         self.pending: list[tuple[str, bytes, int, int]] = []
         self.torque_key, self.reference_key = {a: keys.torque(a) for a in ARMS}, {a: keys.reference(a) for a in ARMS}
@@ -273,9 +280,9 @@ class _Out:
 
 
 def _replay_serial(in_path: str | Path, out_path: str | Path, present: list[str], make: Callable[[str], ArmReplay],
-                   n_sensors: int, progress: bool) -> dict[str, int]:
+                   n_sensors: int, progress: bool, numerics_here: dict[str, str]) -> dict[str, int]:
     arms: dict[str, ArmReplay] = {}
-    out = _Out(out_path)
+    out = _Out(out_path, numerics_here)
     bar = _progress(n_sensors, progress)
     try:
         with bar if bar is not None else contextlib.nullcontext():
@@ -296,7 +303,8 @@ def _replay_serial(in_path: str | Path, out_path: str | Path, present: list[str]
 
 
 def _replay_parallel(in_path: str | Path, out_path: str | Path, present: list[str],
-                     make: Callable[[str], ArmReplay], n_sensors: int, progress: bool) -> dict[str, int]:
+                     make: Callable[[str], ArmReplay], n_sensors: int, progress: bool,
+                     numerics_here: dict[str, str]) -> dict[str, int]:
     ctx = multiprocessing.get_context("fork")
     procs, streams, conns = [], {}, []
     for arm in present:
@@ -308,7 +316,7 @@ def _replay_parallel(in_path: str | Path, out_path: str | Path, present: list[st
         procs.append(p)
         conns.append(recv)
         streams[keys.sensors(arm)] = (arm, _results(recv, arm))
-    out = _Out(out_path)
+    out = _Out(out_path, numerics_here)
     bar = _progress(n_sensors, progress)
     try:
         with bar if bar is not None else contextlib.nullcontext():
