@@ -23,9 +23,13 @@ from exo_ul8.errors import ExoError
 from services.trial.protocol import ProtocolTiming
 from services.trial.runner import REQUIRED, TrialError, TrialRunner
 
-#: the layout exo trial starts (bench/loop.py, README's benchmark table: composed answers sooner and keeps the
-#: reference in admittance where the separate layout misses torques under load; both are tested equal)
-TRIAL_LAYOUT = "composed"
+#: the layout exo trial starts: composed-all, the whole local stack in one process (sensor_io's put runs the
+#: chain; every reference still passes sensor_io's own decode and guard). It is the layout that meets the loop
+#: goals (bench/loop.py: 0.76 core-ms per dual-arm cycle at 1 kHz against 1.78 composed) and the main job's own
+#: speed (8x: 54.8 s against 89.4 s composed for 3 subjects x A, B; bench/trial.py --speeds 0: 8.7x against
+#: 4.4x). composed and separate stay tested with the same checks (tests/e2e/test_trial.py); compose keeps
+#: sensor_io in its own container (docs/deploy.md: its own identity and ACL at the hardware boundary).
+TRIAL_LAYOUT = "composed-all"
 log = logging.getLogger(__name__)
 
 
@@ -51,9 +55,10 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeats", type=int, default=1,
                    help="run every subject K times (paired schemes per repeat); the report gives mean and 95 %% CI")
     p.add_argument("--layout", choices=LAYOUTS, default=TRIAL_LAYOUT,
-                   help=f"composed: estimator and reference in one process (exo run estimator reference; the default, "
-                        f"chosen by bench/loop.py); separate: one process per service; composed-per-arm: one "
-                        f"composed process per arm (default {TRIAL_LAYOUT})")
+                   help=f"composed-all: sensor_io, estimator, reference and recorder in one process (the default, "
+                        f"chosen by bench/loop.py and bench/trial.py); composed: estimator and reference in one "
+                        f"process (exo run estimator reference); composed-io: that with sensor_io; separate: one "
+                        f"process per service; composed-per-arm: one composed process per arm (default {TRIAL_LAYOUT})")
     p.add_argument("--no-report", action="store_true", help="skip the report at the end")
     p.add_argument("--no-view", action="store_true",
                    help="skip adding the Foxglove view channels to trial.mcap at the end (exo view --export later)")

@@ -1,5 +1,7 @@
-"""End to end, separate processes over Zenoh: a short protocol (two targets, both schemes) with the
-simulated person, its recording, the report, and the replay of the recording."""
+"""End to end, processes over Zenoh: a short protocol (two targets, both schemes) with the simulated
+person, its recording, the report, and the replay of the recording; every check on exo trial's default
+layout (composed-all: the whole stack in one process) and on composed (sensor_io and the recorder in
+processes of their own, the layout compose runs)."""
 
 from __future__ import annotations
 
@@ -11,10 +13,11 @@ import sys
 import numpy as np
 import pytest
 
-from exo_analysis.recording import iter_decoded
+from exo_analysis.recording import iter_decoded, metadata_of
 from exo_ul8 import keys
 from exo_ul8.messages import JointReference, SensorSample, TorqueEstimate
 from services.replay.main import replay
+from services.trial.main import TRIAL_LAYOUT
 from services.viewer import core
 from tests.services.viewer.foxglove_check import check_viewable
 
@@ -23,15 +26,21 @@ pytestmark = pytest.mark.slow
 ARM = "right"
 
 
-@pytest.fixture(scope="module")
-def trial(tmp_path_factory):
+#: the default (None: no --layout) and the compose layout; EXO_TEST_TRIAL_LAYOUT adds another by hand
+LAYOUTS = [None, "composed", *filter(None, [os.environ.get("EXO_TEST_TRIAL_LAYOUT")])]
+
+
+@pytest.fixture(scope="module", params=LAYOUTS, ids=lambda v: v or f"default-{TRIAL_LAYOUT}")
+def trial(request, tmp_path_factory):
     out = tmp_path_factory.mktemp("trials")
     cmd = [sys.executable, "-m", "exo_runtime.cli", "trial", "--subjects", "S1", "--schemes", "A,B", "--targets", "2",
            "--speed", "0", "--familiarize-s", "2", "--rest-s", "1", "--out", str(out), "--id", "e2e"]
-    if os.environ.get("EXO_TEST_TRIAL_LAYOUT"):  # the same checks on another layout (e.g. composed-all), by hand
-        cmd += ["--layout", os.environ["EXO_TEST_TRIAL_LAYOUT"]]
+    if request.param:
+        cmd += ["--layout", request.param]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    meta = metadata_of(out / "e2e" / "trial.mcap", "trial") or {}
+    assert meta.get("layout") == (request.param or TRIAL_LAYOUT), meta  # the layout that ran is recorded
     return out / "e2e"
 
 
