@@ -180,6 +180,70 @@ def _whiteness(u: np.ndarray) -> tuple[int, int, float]:
         largest = max(largest, float(np.max(np.abs(rho))))
     return inside, total, largest
 
+class _WindowedNIS:
+    """What both filter checks accumulate over the segments and how they summarise it: the filter's NIS
+    over 1 s windows (``win`` samples of ``p_ch`` channels), each channel's own NIS over the same windows,
+    the cross-correlation of the normalised innovations, the whiteness of the whitened ones, and the
+    windows' activity (mean |Δz| of the data) for the rest / moving split."""
+
+    def __init__(self, p_ch: int, win: int):
+        self.p_ch, self.win, self.dof = p_ch, win, p_ch * win
+        # chi-square 95 % bounds of a window's NIS (dof) and of one channel's (win): 2 gammaincinv(k / 2, p)
+        self.lo, self.hi = 2.0 * gammaincinv(self.dof / 2.0, 0.025), 2.0 * gammaincinv(self.dof / 2.0, 0.975)
+        self.lo1, self.hi1 = 2.0 * gammaincinv(win / 2.0, 0.025), 2.0 * gammaincinv(win / 2.0, 0.975)
+        self.nis_w: list[float] = []
+        self.act_w: list[float] = []
+        self.nis_all: list[np.ndarray] = []
+        self.inside_ch = self.total_ch = self.inside_ac = self.total_ac = 0
+        self.max_ac = 0.0
+        self.cross, self.n_cross = np.zeros((p_ch, p_ch)), 0
+
+    def add(self, nis: np.ndarray, en: np.ndarray, white: np.ndarray, z: np.ndarray) -> None:
+        """One segment after its burn-in: ``nis`` (N,), ``en`` (N, p_ch) the innovations over their assumed
+        SD, ``white`` (N, p_ch) the whitened innovations; ``z`` the segment's data (N + BURN_SAMPLES, ...).
+        A segment shorter than one window is left out."""
+        win, p_ch = self.win, self.p_ch
+        if nis.shape[0] < win:
+            return
+        self.nis_all.append(nis)
+        nw = nis.shape[0] // win
+        self.nis_w.extend(nis[: nw * win].reshape(nw, win).sum(axis=1).tolist())
+        act = np.abs(np.diff(z[BURN_SAMPLES - 1:], axis=0)).sum(axis=1)
+        self.act_w.extend(act[: nw * win].reshape(nw, win).mean(axis=1).tolist())
+        ch = (en[: nw * win] ** 2).reshape(nw, win, p_ch).sum(axis=1)
+        self.inside_ch += int(np.sum((ch >= self.lo1) & (ch <= self.hi1)))
+        self.total_ch += ch.size
+        self.cross += en.T @ en
+        self.n_cross += en.shape[0]
+        a_in, a_tot, a_max = _whiteness(white)
+        self.inside_ac, self.total_ac = self.inside_ac + a_in, self.total_ac + a_tot
+        self.max_ac = max(self.max_ac, a_max)
+
+    def cross_correlation(self) -> np.ndarray | None:
+        """The channels' correlation matrix of the normalised innovations, or None before any segment."""
+        if not self.n_cross:
+            return None
+        cc = self.cross / self.n_cross
+        d = np.sqrt(np.diag(cc))
+        return cc / np.outer(d, d)
+
+    def result(self, ceiling: float) -> FilterCheck:
+        nw = np.array(self.nis_w)
+        mean = float(np.concatenate(self.nis_all).mean() / self.p_ch) if self.nis_all else float("nan")
+        rest = moving = max_cc = float("nan")
+        if nw.size >= 3:
+            order = np.argsort(np.array(self.act_w), kind="stable")
+            third = nw.size // 3
+            rest, moving = float(nw[order[:third]].mean() / self.dof), float(nw[order[-third:]].mean() / self.dof)
+        cc = self.cross_correlation()
+        if cc is not None:
+            max_cc = float(np.max(np.abs(cc - np.diag(np.diag(cc)))))
+        return FilterCheck(float(np.mean((nw >= self.lo) & (nw <= self.hi))) if nw.size else float("nan"), mean,
+                           int(nw.size), self.inside_ac / self.total_ac if self.total_ac else float("nan"),
+                           self.max_ac, self.inside_ch / self.total_ch if self.total_ch else float("nan"), max_cc,
+                           rest, moving, ceiling)
+
+
 def paper_model(dt: float) -> LinearModel:
     """Scheme B's model (eq. 8, 10): A = I7, C = H (15, 7), Qw = Δt diag(q), R = diag(r)."""
     n = H_MEAS.shape[1]
@@ -277,56 +341,24 @@ def check_filter(z_segments: Sequence[np.ndarray], q: np.ndarray, r: np.ndarray,
     # whitening: u = W e has identity covariance when S is right
     W = np.linalg.cholesky(Sinv).T
     win = max(1, int(round(NIS_WINDOW_S / dt)))
-    p_ch = m.C.shape[0]  # channels: 15 contributions, 18 wrench axes (model "wrench")
-    dof = p_ch * win  # chi-square quantile: 2 gammaincinv(dof / 2, p)
-    lo, hi = 2.0 * gammaincinv(dof / 2.0, 0.025), 2.0 * gammaincinv(dof / 2.0, 0.975)
-    lo1, hi1 = 2.0 * gammaincinv(win / 2.0, 0.025), 2.0 * gammaincinv(win / 2.0, 0.975)
+    acc = _WindowedNIS(m.C.shape[0], win)  # channels: 15 contributions, 18 wrench axes (model "wrench")
     sd = np.sqrt(np.diag(S))
-    nis_w, nis_all, act_w, inside_ch, total_ch = [], [], [], 0, 0
-    inside_ac, total_ac, max_ac = 0, 0, 0.0
-    cross = np.zeros((p_ch, p_ch))
-    n_cross = 0
     for y in z_segments:
         e = innovations(m, L, y, np.linalg.pinv(m.C) @ y[0])[BURN_SAMPLES:]
         if e.shape[0] < win:
             continue
-        nis = np.einsum("ki,ij,kj->k", e, Sinv, e)
-        nis_all.append(nis)
-        nw = e.shape[0] // win
-        nis_w.extend(nis[: nw * win].reshape(nw, win).sum(axis=1).tolist())
-        act = np.abs(np.diff(y[BURN_SAMPLES - 1:], axis=0)).sum(axis=1)
-        act_w.extend(act[: nw * win].reshape(nw, win).mean(axis=1).tolist())
-        en = e / sd
-        ch = (en[: nw * win] ** 2).reshape(nw, win, p_ch).sum(axis=1)
-        inside_ch += int(np.sum((ch >= lo1) & (ch <= hi1)))
-        total_ch += ch.size
-        cross += en.T @ en
-        n_cross += en.shape[0]
-        a_in, a_tot, a_max = _whiteness(e @ W.T)
-        inside_ac, total_ac, max_ac = inside_ac + a_in, total_ac + a_tot, max(max_ac, a_max)
-    nw = np.array(nis_w)
-    mean = float(np.concatenate(nis_all).mean() / p_ch) if nis_all else float("nan")
-    rest = moving = max_cc = float("nan")
-    if nw.size >= 3:
-        order = np.argsort(np.array(act_w), kind="stable")
-        third = nw.size // 3
-        rest, moving = float(nw[order[:third]].mean() / dof), float(nw[order[-third:]].mean() / dof)
+        acc.add(np.einsum("ki,ij,kj->k", e, Sinv, e), e / sd, e @ W.T, y)
     ceiling = float("nan")
-    if n_cross:
-        cc = cross / n_cross
-        d = np.sqrt(np.diag(cc))
-        cc = cc / np.outer(d, d)
-        max_cc = float(np.max(np.abs(cc - np.diag(np.diag(cc)))))
+    cc = acc.cross_correlation()
+    if cc is not None:
         # NIS of a window = sum of win i.i.d. u^T A u, u ~ N(0, cc), A = D^1/2 S^-1 D^1/2 (D = diag S):
         # mean win tr(A cc), variance 2 win tr((A cc)^2); a moment-matched gamma gives the fraction inside
         A = sd[:, None] * Sinv * sd[None, :]
         Ac = A @ cc
         mean_w, var_w = win * float(np.trace(Ac)), 2.0 * win * float(np.trace(Ac @ Ac))
         shape, scale = mean_w * mean_w / var_w, var_w / mean_w
-        ceiling = float(gammainc(shape, hi / scale) - gammainc(shape, lo / scale))
-    return FilterCheck(float(np.mean((nw >= lo) & (nw <= hi))) if nw.size else float("nan"), mean, int(nw.size),
-                       inside_ac / total_ac if total_ac else float("nan"), max_ac,
-                       inside_ch / total_ch if total_ch else float("nan"), max_cc, rest, moving, ceiling)
+        ceiling = float(gammainc(shape, acc.hi / scale) - gammainc(shape, acc.lo / scale))
+    return acc.result(ceiling)
 
 
 def _usable_segments(z_segments: Sequence[np.ndarray], dt: float, p: int = N_MEAS) -> list[np.ndarray]:
@@ -604,14 +636,7 @@ def check_filter_core(z_segments: Sequence[np.ndarray], jac_segments: Sequence[n
     from services.estimator.core import MEAS_INDEX
 
     p_ch = N_WRENCH if model == "wrench" else N_MEAS
-    win = max(1, int(round(NIS_WINDOW_S / dt_of(make_filter))))
-    dof = p_ch * win
-    lo, hi = 2.0 * gammaincinv(dof / 2.0, 0.025), 2.0 * gammaincinv(dof / 2.0, 0.975)
-    lo1, hi1 = 2.0 * gammaincinv(win / 2.0, 0.025), 2.0 * gammaincinv(win / 2.0, 0.975)
-    nis_w: list[float] = []
-    act_w: list[float] = []
-    nis_all, inside_ch, total_ch, inside_ac, total_ac, max_ac = [], 0, 0, 0, 0, 0.0
-    cross, n_cross = np.zeros((p_ch, p_ch)), 0
+    acc = _WindowedNIS(p_ch, max(1, int(round(NIS_WINDOW_S / dt_of(make_filter)))))
     for z, jac in zip(z_segments, jac_segments, strict=True):
         kf = make_filter()
         N = z.shape[0]
@@ -632,37 +657,9 @@ def check_filter_core(z_segments: Sequence[np.ndarray], jac_segments: Sequence[n
             w = np.linalg.solve(np.linalg.cholesky(S), y)
             u[k], nis[k] = w, float(w @ w)
             en[k] = y / np.sqrt(np.diag(S))
-        u, nis, en = u[BURN_SAMPLES:], nis[BURN_SAMPLES:], en[BURN_SAMPLES:]
-        if u.shape[0] < win:
-            continue
-        nis_all.append(nis)
-        nw = u.shape[0] // win
-        nis_w.extend(nis[: nw * win].reshape(nw, win).sum(axis=1).tolist())
-        act = np.abs(np.diff(z[BURN_SAMPLES - 1:], axis=0)).sum(axis=1)
-        act_w.extend(act[: nw * win].reshape(nw, win).mean(axis=1).tolist())
-        ch = (en[: nw * win] ** 2).reshape(nw, win, p_ch).sum(axis=1)
-        inside_ch += int(np.sum((ch >= lo1) & (ch <= hi1)))
-        total_ch += ch.size
-        cross += en.T @ en
-        n_cross += en.shape[0]
-        a_in, a_tot, a_max = _whiteness(u)
-        inside_ac, total_ac, max_ac = inside_ac + a_in, total_ac + a_tot, max(max_ac, a_max)
-    nw_a = np.array(nis_w)
-    mean = float(np.concatenate(nis_all).mean() / p_ch) if nis_all else float("nan")
-    rest = moving = max_cc = float("nan")
-    if nw_a.size >= 3:
-        order = np.argsort(np.array(act_w), kind="stable")
-        third = nw_a.size // 3
-        rest, moving = float(nw_a[order[:third]].mean() / dof), float(nw_a[order[-third:]].mean() / dof)
-    if n_cross:
-        cc = cross / n_cross
-        d = np.sqrt(np.diag(cc))
-        cc = cc / np.outer(d, d)
-        max_cc = float(np.max(np.abs(cc - np.diag(np.diag(cc)))))
+        acc.add(nis[BURN_SAMPLES:], en[BURN_SAMPLES:], u[BURN_SAMPLES:], z)
     # the NIS uses the full S_k: its ceiling is chi-square's own 95 % (no cross-correlation left out)
-    return FilterCheck(float(np.mean((nw_a >= lo) & (nw_a <= hi))) if nw_a.size else float("nan"), mean,
-                       int(nw_a.size), inside_ac / total_ac if total_ac else float("nan"), max_ac,
-                       inside_ch / total_ch if total_ch else float("nan"), max_cc, rest, moving, 0.95)
+    return acc.result(0.95)
 
 
 def dt_of(make_filter: Any) -> float:
