@@ -115,6 +115,15 @@ def _assert_same_bits(a: np.ndarray, b: np.ndarray, what: str, k: int) -> None:
     assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), f"cycle {k}: {what} differs: {a!r} vs {b!r}"
 
 
+def _assert_cycle_same_bits(gen: ReferenceGenerator, got: tuple, oracle: tuple, k: int) -> None:
+    """One cycle's q_ref, dq_ref, limited and the generator's next q against the oracle's, bit for bit."""
+    (q, dq, lim), (q0, dq0, lim0, q_next) = got, oracle
+    _assert_same_bits(q, q0, "q_ref", k)
+    _assert_same_bits(dq, dq0, "dq_ref", k)
+    _assert_same_bits(lim, lim0, "limited", k)
+    _assert_same_bits(np.array(gen._q), q_next, "q_ref[k+1]", k)
+
+
 CASES = [("A", "velocity"), ("B", "velocity"), ("B", "position")]
 
 
@@ -139,10 +148,7 @@ def test_step_is_bit_exact_against_the_array_formulation(scheme, output):
         q, dq, lim, mode = gen.step(gamma, np.zeros(7))
         first = False
         assert mode == "admittance"
-        _assert_same_bits(q, q0, "q_ref", k)
-        _assert_same_bits(dq, dq0, "dq_ref", k)
-        _assert_same_bits(lim, lim0, "limited", k)
-        _assert_same_bits(np.array(gen._q), q_next, "q_ref[k+1]", k)
+        _assert_cycle_same_bits(gen, (q, dq, lim), (q0, dq0, lim0, q_next), k)
 
 
 def test_scheme_switches_limit_changes_and_mirror_targets_are_bit_exact():
@@ -168,10 +174,7 @@ def test_scheme_switches_limit_changes_and_mirror_targets_are_bit_exact():
         q, dq, lim, mode = gen.step(gamma, np.zeros(7), target=target)
         first = False
         assert mode == ("mirror" if target is not None else "admittance")
-        _assert_same_bits(q, q0, "q_ref", k)
-        _assert_same_bits(dq, dq0, "dq_ref", k)
-        _assert_same_bits(lim, lim0, "limited", k)
-        _assert_same_bits(np.array(gen._q), q_next, "q_ref[k+1]", k)
+        _assert_cycle_same_bits(gen, (q, dq, lim), (q0, dq0, lim0, q_next), k)
 
 
 def test_limit_velocity_array_interface_matches_the_scalar_path():
