@@ -188,3 +188,70 @@ def test_a_chain_that_never_returns_faults_sensor_io_which_then_holds(session_fa
     finally:
         release.set()
         host.close()
+
+
+def test_hosted_chain_never_moves_before_an_arm_and_an_estop_holds_until_the_next_arm(session_factory):
+    """exo trial's default layout hosts sensor_io with the control components: the arm does not move
+    before an explicit arm (hundreds of cycles in hold), moves once armed, holds on an e-stop within a
+    few cycles, and stays held (no admittance reference, sensor_io's guard not armed) for hundreds of
+    cycles until it is armed again; then it moves again."""
+    dep = load_config("deploy/config/default.toml")
+    host = Host(session_factory())
+    args = argparse.Namespace(backend="sim", speed=0.0, replay_file=None, wait_for="",
+                              hosted=("sensor_io", "estimator", "reference"))
+    observer = session_factory()
+    modes: dict[int, str] = {}
+    lock = threading.Lock()
+
+    def on_ref(sample: zenoh.Sample) -> None:
+        r = JointReference.decode(sample.payload.to_bytes())
+        with lock:
+            modes[r.seq] = r.mode
+
+    sub = observer.declare_subscriber(keys.reference(ARM), on_ref)
+    estop = observer.declare_publisher(keys.ESTOP)
+
+    def admittance_after(seq: int) -> list[int]:
+        with lock:
+            return [k for k, m in modes.items() if k > seq and m == "admittance"]
+
+    try:
+        io = host.add(SensorIOComponent, dep, [ARM], args)
+        host.add(EstimatorComponent, dep, [ARM], args)
+        host.add(ReferenceComponent, dep, [ARM], args)
+        host.ready()
+        host.start()
+        loop: ArmLoop = io.loops[ARM]  # type: ignore[attr-defined]
+        ch = host.components["sensor_io"]
+        # 1. not armed: 300 cycles, every one in hold, the observer routed (it sees references)
+        assert _until(lambda: ch.counters["published"] >= 300 and len(modes) > 0)
+        assert loop.holding and not loop.guard.armed and not admittance_after(-1)
+
+        def arm_until_moving() -> None:
+            for _ in range(200):  # an arm sent before the subscriber is routed is lost: retry, bounded
+                estop.put(EStop(arm=ARM, seq=0, t_ns=0, engaged=False, source="test").encode())
+                if _until(lambda: loop.guard.armed and not loop.holding, 0.25):
+                    return
+            raise AssertionError(f"never armed: {loop.guard.code}")
+
+        # 2. armed: it moves
+        arm_until_moving()
+        # 3. an e-stop: hold (retried until seen, bounded), then 300 more cycles without a re-arm
+        for _ in range(200):
+            estop.put(EStop(arm=ARM, seq=1, t_ns=0, engaged=True, source="test", reason="test").encode())
+            if _until(lambda: loop.holding and not loop.guard.armed, 0.25):
+                break
+        assert loop.holding and not loop.guard.armed, loop.guard.code
+        held_at = ch.counters["published"]
+        with lock:
+            last_seen = max(modes)
+        assert _until(lambda: ch.counters["published"] >= held_at + 300)
+        assert loop.holding and not loop.guard.armed, loop.guard.code
+        assert _until(lambda: max(modes) > last_seen + 200)  # the observer saw those cycles' references
+        assert not admittance_after(last_seen + 5), "admittance after the e-stop without a re-arm"
+        # 4. an explicit re-arm: it moves again
+        arm_until_moving()
+    finally:
+        host.close()
+        sub.undeclare()
+        estop.undeclare()
