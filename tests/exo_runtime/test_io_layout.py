@@ -181,7 +181,10 @@ def test_a_chain_that_never_returns_faults_sensor_io_which_then_holds(session_fa
         ch = host.components["sensor_io"]
         assert _until(lambda: ch.counters["published"] == 5)  # seq 0..4 went out; the put of seq 5 is stuck
         io.stall_s = 0.2  # type: ignore[attr-defined]  # (instead of CYCLE_STALL_S, once the cycles before ran)
-        assert _until(lambda: ch.faulted is not None), dict(ch.counters)
+        # the fault latches in steps on the heartbeat thread (faulted, then Status, then the component's
+        # hold): wait for all of them, bounded, before reading them
+        assert _until(lambda: ch.faulted is not None and ch.state[ARM][0] == "fault"
+                      and io.loops[ARM].estop), (ch.faulted, ch.state, dict(ch.counters))  # type: ignore[attr-defined]
         assert "CycleStalled" in ch.faulted[1] and ch.state[ARM][0] == "fault", (ch.faulted, ch.state)
         assert io.loops[ARM].estop  # type: ignore[attr-defined]
         assert ch.counters["published"] == 5  # seq 0..4: the put of seq 5 never returned
