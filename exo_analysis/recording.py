@@ -77,18 +77,25 @@ def iter_decoded(path: str | Path, topics: list[str] | None = None, counters: di
         yield topic, msg, log_time
 
 
-def metadata_of(path: str | Path, name: str) -> dict[str, str] | None:
-    """The first MCAP Metadata record called ``name`` (str -> str), or None (also for a file without an
-    index: a recording cut by a crash keeps its messages readable and is read without its metadata here)."""
+def metadata(path: str | Path) -> dict[str, dict[str, str]]:
+    """Every MCAP Metadata record of ``path`` by name (str -> str; the last of a repeated name). Raises
+    RecordingError when the file has no readable index (a recording cut by a crash keeps its messages
+    readable, its metadata not: ``exo recover`` writes them again)."""
     p = check_mcap(path)
     with open(p, "rb") as f:
         try:
-            for m in make_reader(f).iter_metadata():
-                if m.name == name:
-                    return dict(m.metadata)
+            return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
         except Exception as e:
-            log.debug("metadata of %s: %s", p, e)
-    return None
+            raise RecordingError(f"{str(p)!r}: no readable metadata ({type(e).__name__}: {e})") from None
+
+
+def metadata_of(path: str | Path, name: str) -> dict[str, str] | None:
+    """The MCAP Metadata record called ``name``, or None (also for a file without a readable index)."""
+    try:
+        return metadata(path).get(name)
+    except RecordingError as e:
+        log.debug("%s", e)
+        return None
 
 
 def topics_of(path: str | Path) -> dict[str, int]:

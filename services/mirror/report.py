@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from exo_analysis.recording import iter_decoded
+from exo_analysis.recording import metadata as recording_metadata
 from exo_ul8 import ARMS, N_JOINTS, SAGITTAL_M, keys
 from exo_ul8.config import parse_config
 from exo_ul8.errors import RecordingError
@@ -100,8 +101,6 @@ class MirrorRecording:
 
 def load_mirror_recording(path: str | Path, leader: str | None = None) -> MirrorRecording:
     """Decode what the report needs (RecordingError if there is no mirror traffic)."""
-    from mcap.reader import make_reader
-
     p = Path(path)
     topics = [keys.sensors(a) for a in ARMS] + [keys.reference(a) for a in ARMS] + [keys.mirror(a) for a in ARMS]
     topics += [keys.status(a, svc) for a in ARMS for svc in ("reference", "sensor_io")] + [keys.CUE]
@@ -116,11 +115,10 @@ def load_mirror_recording(path: str | Path, leader: str | None = None) -> Mirror
         elif keys.parse(topic)[0] == getattr(msg, "arm", None):
             raw[topic].append((log_ns, msg))
     metadata: dict[str, dict[str, str]] = {}
-    with open(p, "rb") as f:
-        try:
-            metadata = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
-        except Exception as e:  # a recovered file may lack its summary: metadata is optional here
-            log.warning("%s: no metadata (%s)", p, e)
+    try:
+        metadata = recording_metadata(p)
+    except RecordingError as e:  # a recovered file may lack its summary: metadata is optional here
+        log.warning("%s", e)
     configs = {}
     for a in ARMS:
         md = metadata.get(f"config/{a}")
