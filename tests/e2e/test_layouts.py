@@ -13,7 +13,7 @@ from exo_runtime.launcher import IO_LAYOUTS, LAYOUTS, LocalStack, default_servic
 from exo_runtime.session import zenoh_config
 from exo_ul8 import keys
 from exo_ul8.config import load_config
-from tests.exo_runtime.layout_driver import SimDriver, assert_bit_identical
+from tests.exo_runtime.layout_driver import ARM_AT, SimDriver, assert_bit_identical
 
 pytestmark = pytest.mark.slow
 
@@ -46,14 +46,15 @@ def _run(tmp_path, layout: str, attempt: int = 0) -> tuple[dict, dict, list[str]
 def test_every_layout_gives_bit_identical_torques_and_references(tmp_path):
     assert LAYOUTS == ("separate", "composed", "composed-per-arm", *IO_LAYOUTS)  # IO layouts: test_io_layout.py
     # The re-arm (an EStop on its own key) races the samples through the router: under load it has been
-    # seen to land a few cycles late. What is compared is the computation, so a layout whose arming cycle
-    # differs from the base's is run again (bounded); any other difference fails.
-    runs = {"separate": _run(tmp_path, "separate")}
-    first = {a: m.index("admittance") if "admittance" in m else -1 for a, m in runs["separate"][1].items()}
-    for layout in ("composed", "composed-per-arm"):  # the layouts whose sensor_io the test can play
-        for attempt in range(3):
+    # seen to land a few cycles late, in any layout (the base's included). What is compared is the
+    # computation, so every layout runs until it armed on the driver's cycle ARM_AT (bounded); any other
+    # difference fails.
+    designed = {a: ARM_AT for a in ARMS}
+    runs = {}
+    for layout in ("separate", "composed", "composed-per-arm"):  # the layouts whose sensor_io the test can play
+        for attempt in range(4):
             runs[layout] = _run(tmp_path, layout, attempt)
-            if {a: m.index("admittance") if "admittance" in m else -1 for a, m in runs[layout][1].items()} == first:
+            if {a: m.index("admittance") if "admittance" in m else -1 for a, m in runs[layout][1].items()} == designed:
                 break
     assert runs["separate"][2] == ["estimator", "reference"]
     assert runs["composed"][2] == ["control"]

@@ -24,6 +24,9 @@ from exo_ul8.messages import EStop, JointReference, TorqueEstimate, message_type
 from exo_ul8.protocol import start_posture, target_positions
 
 WAIT_S = 20.0
+#: the cycle the driver arms at: its release goes out just before that cycle's samples, so the first
+#: admittance reference answers this cycle unless the release was overtaken (a late arming)
+ARM_AT = 20
 
 
 class SimDriver:
@@ -64,7 +67,7 @@ class SimDriver:
             time.sleep(0.05)
         raise AssertionError(f"services not alive: {sorted(want - have)}")
 
-    def run(self, n: int, arm_at: int = 20, reach_at: int = 60, return_at: int = 260) -> dict[str, list[str]]:
+    def run(self, n: int, arm_at: int = ARM_AT, reach_at: int = 60, return_at: int = 260) -> dict[str, list[str]]:
         """Run ``n`` cycles; returns the reference modes per arm."""
         modes: dict[str, list[str]] = {a: [] for a in self.arms}
         for k in range(n):
