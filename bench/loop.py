@@ -49,7 +49,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -59,6 +59,7 @@ import zenoh
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import RESULTS, hop_baseline, hop_baselines, print_table, save_to, start_stack, stats_us  # noqa: E402, F401
+from exo_runtime import realtime  # noqa: E402
 from exo_runtime.discovery import wait_services  # noqa: E402
 from exo_runtime.host import ComponentHost, Host, component_class  # noqa: E402
 from exo_runtime.launcher import LocalStack  # noqa: E402
@@ -74,18 +75,23 @@ from services.sensor_io.sim.backend import SimBackend  # noqa: E402
 WARMUP_S = 2.0  #: arming and warm-up before the measured window (s)
 
 
-LAYOUTS = ("separate", "composed", "composed-per-arm", "per-arm", "composed-io", "composed-all")
+LAYOUTS = ("separate", "composed", "composed-per-arm", "per-arm", "composed-io", "composed-all",
+           "composed-io-per-arm", "composed-all-per-arm")
 #: layouts whose control components (and recorder) run in the bench process, i.e. beside sensor_io
 IN_PROCESS = {"composed-io": ("estimator", "reference"), "composed-all": ("estimator", "reference", "recorder")}
+#: layouts with one bench sensor_io process per arm (spawned), the components of that arm hosted in it
+#: (``composed-all-per-arm``: a recorder per arm, each writing its own MCAP)
+PER_ARM_PROCESS = {"composed-io-per-arm": ("estimator", "reference"),
+                   "composed-all-per-arm": ("estimator", "reference", "recorder")}
 
 
 def layout_services(layout: str, cfg: str, out_mcap: Path) -> list[tuple[str, str, list[str]]]:
     """(name, module, args) of the processes of a layout (the recorder always runs)."""
     common = ["--config", cfg]
     procs = [("recorder", "services.recorder", [*common, "--arm", "both", "--out", str(out_mcap)])]
-    if layout == "composed-io":
+    if layout in ("composed-io", "composed-io-per-arm"):
         return procs
-    if layout == "composed-all":
+    if layout in ("composed-all", "composed-all-per-arm"):
         return []
     if layout == "separate":
         procs += [(n, f"services.{n}", [*common, "--arm", "both"]) for n in ("estimator", "reference")]
@@ -190,7 +196,7 @@ def new_rec(on_read) -> dict:
     return {"sent": {}, "arrived": {}, "mode": {}, "moved": {}, "sim_cpu_ns": 0, "on_read": on_read}
 
 
-def bench_sensor_io(stack: LocalStack, cfg_path: str, dt: float, arms: Sequence[tuple[str, type, type, dict]],
+def bench_sensor_io(endpoint: str, cfg_path: str, dt: float, arms: Sequence[tuple[str, type, type, dict]],
                     hosted: tuple[str, ...] = (), out_mcap: Path | None = None
                     ) -> tuple[Host, ComponentHost, list[ArmLoop]]:
     """The bench process as sensor_io: one ``loop_cls`` (an ArmLoop) per (arm, backend class, loop class,
@@ -198,7 +204,9 @@ def bench_sensor_io(stack: LocalStack, cfg_path: str, dt: float, arms: Sequence[
     ``hosted`` beside it (the IN_PROCESS layouts: e.g. ``exo run sensor_io estimator reference``); the
     host is ready and started, the loops are not."""
     dep = load_config(cfg_path)
-    host = Host(zenoh.open(zenoh_config(mode="peer", connect=[stack.endpoint])))
+    # the real-time options as a service applies them (the config's, EXO_REALTIME over it), before the session
+    realtime.apply_from_config(dep.arm(arms[0][0]), "sensor_io(bench)")
+    host = Host(zenoh.open(zenoh_config(mode="peer", connect=[endpoint])))
     node = host.port("sensor_io", [a for a, *_ in arms])
     loops: list[ArmLoop] = []
     for arm, base, loop_cls, rec in arms:
@@ -207,10 +215,26 @@ def bench_sensor_io(stack: LocalStack, cfg_path: str, dt: float, arms: Sequence[
     args = argparse.Namespace(config=cfg_path, out=str(out_mcap), meta=None, rx=None, view=False,
                               hosted=("sensor_io", *hosted))
     for name in hosted:
-        host.add(component_class(name), dep, list(ARMS), args)
+        host.add(component_class(name), dep, [a for a, *_ in arms], args)
     host.ready()
     host.start()
     return host, node, loops
+
+
+def arm_until(estop, arm: str, recs: dict[str, dict], loops: list[ArmLoop], moving: Callable[[str, str | None], bool],
+              done: Callable[[], bool], stop: threading.Event) -> int:
+    """Re-arm ``arm`` ("both" or one arm; an e-stop release on ``estop``) every 0.1 s while some arm of
+    ``recs`` has a last reference mode for which ``moving(arm, mode)`` is false or some loop's guard
+    is not armed, until ``done()`` (the measured window started) or ``stop``; returns the re-arms
+    (inside the window nothing is re-armed: a hold shows)."""
+    rearms = 0
+    while not done() and not stop.is_set():
+        modes = {a: (r["mode"][max(r["mode"])] if r["mode"] else None) for a, r in recs.items()}
+        if not all(moving(a, m) for a, m in modes.items()) or not all(lp.guard.armed for lp in loops):
+            estop.put(EStop(arm=arm, seq=0, t_ns=0, engaged=False, source="bench").encode())
+            rearms += 1
+        time.sleep(0.1)  # the bench's arming cadence, not a synchronisation
+    return rearms
 
 
 def start_loops(loops: list[ArmLoop], stop: threading.Event) -> list[threading.Thread]:
@@ -262,19 +286,13 @@ def run_loop(stack: LocalStack, s: zenoh.Session, cfg_path: str, rate_hz: float,
 
     for arm in ARMS:
         recs[arm] = new_rec(on_read)
-    host, node, loops = bench_sensor_io(stack, cfg_path, dt, [(arm, ARM_MODELS[arm_model], TimedLoop, recs[arm])
-                                                              for arm in ARMS], hosted, out_mcap)
+    arms = [(arm, ARM_MODELS[arm_model], TimedLoop, recs[arm]) for arm in ARMS]
+    host, node, loops = bench_sensor_io(stack.endpoint, cfg_path, dt, arms, hosted, out_mcap)
     estop = s.declare_publisher(keys.ESTOP)  # from another session: the components hosted here hear it
     threads = start_loops(loops, stop)
     # arm both references during the warm-up (they start in hold); re-arm (counted) until the window
     # starts if a start-up hiccup made one hold; inside the window nothing is re-armed: a hold shows
-    rearms = 0
-    while "t0" not in window and not stop.is_set():
-        modes = {a: (recs[a]["mode"][max(recs[a]["mode"])] if recs[a]["mode"] else None) for a in ARMS}
-        if not all(m == "admittance" for m in modes.values()) or not all(lp.guard.armed for lp in loops):
-            estop.put(EStop(arm="both", seq=0, t_ns=0, engaged=False, source="bench").encode())
-            rearms += 1
-        time.sleep(0.1)  # the bench's arming cadence, not a synchronisation
+    rearms = arm_until(estop, "both", recs, loops, lambda _a, m: m == "admittance", lambda: "t0" in window, stop)
     for t in threads:
         t.join(timeout=seconds + 120)
     stop.set()
@@ -292,19 +310,122 @@ def run_loop(stack: LocalStack, s: zenoh.Session, cfg_path: str, rate_hz: float,
            "cpu_cores_used": cpu_total / wall, "sensor_io_counters": counters, "warmup_rearms": rearms,
            "arm_model": arm_model, "arms": {}}
     for arm in ARMS:
-        r = recs[arm]
-        lat, missed, adm = [], 0, 0
-        for seq in range(warm, end_seq):
-            t_s, t_r = r["sent"].get(seq), r["arrived"].get(seq)
-            if t_r is None or t_s is None or t_r - t_s > dt * 1e9:
-                missed += 1
-            if t_r is not None and t_s is not None:
-                lat.append(t_r - t_s)
-            adm += r["mode"].get(seq) == "admittance"
-        moved = sum(bool(r["moved"].get(seq)) for seq in range(warm, end_seq))
-        out["arms"][arm] = dict(stats_us(lat), missed=missed, missed_fraction=missed / n, admittance_fraction=adm / n,
-                                moved_fraction=moved / n)
+        out["arms"][arm] = arm_stats(recs[arm], warm, end_seq, dt)
     return out
+
+
+def arm_stats(r: dict, warm: int, end_seq: int, dt: float) -> dict:
+    """One arm's latency stats (µs), missed / admittance / moved fractions over seqs [warm, end_seq)."""
+    n = end_seq - warm
+    lat, missed, adm = [], 0, 0
+    for seq in range(warm, end_seq):
+        t_s, t_r = r["sent"].get(seq), r["arrived"].get(seq)
+        if t_r is None or t_s is None or t_r - t_s > dt * 1e9:
+            missed += 1
+        if t_r is not None and t_s is not None:
+            lat.append(t_r - t_s)
+        adm += r["mode"].get(seq) == "admittance"
+    moved = sum(bool(r["moved"].get(seq)) for seq in range(warm, end_seq))
+    return dict(stats_us(lat), missed=missed, missed_fraction=missed / n, admittance_fraction=adm / n,
+                moved_fraction=moved / n)
+
+
+def arm_worker(arm: str, endpoint: str, cfg_path: str, rate_hz: float, seconds: float, arm_model: str,
+               hosted: tuple[str, ...], out_mcap: str | None, ready, go, started, ended, conn) -> None:
+    """One arm's bench sensor_io in a process of its own (the ``*-per-arm`` layouts, spawned): the
+    components ``hosted`` for this arm beside it, armed by its own e-stop release (this arm only);
+    sets ``ready`` when up, starts on ``go``, sets ``started`` / ``ended`` at the measured window's
+    first / last sample and sends {"arm", "stats", "counters", "rearms", "sim_cpu_s"} over ``conn``."""
+    logging.getLogger("exo.sensor_io.guard").setLevel(logging.ERROR)
+    dt = 1.0 / rate_hz
+    warm = int(WARMUP_S * rate_hz)
+    end_seq = warm + int(seconds * rate_hz)
+    stop = threading.Event()
+    sim: dict[str, int] = {}
+
+    def on_read(_arm: str, seq: int) -> None:
+        if seq == warm:
+            sim["0"] = rec["sim_cpu_ns"]
+            started.set()
+        elif seq == end_seq:
+            sim["1"] = rec["sim_cpu_ns"]
+            ended.set()
+        elif seq > end_seq + int(0.1 * rate_hz):
+            stop.set()
+
+    rec = new_rec(on_read)
+    host, node, loops = bench_sensor_io(endpoint, cfg_path, dt, [(arm, ARM_MODELS[arm_model], TimedLoop, rec)],
+                                        hosted, Path(out_mcap) if out_mcap else None)
+    s = zenoh.open(zenoh_config(mode="peer", connect=[endpoint]))
+    estop = s.declare_publisher(keys.ESTOP)
+    ready.set()
+    go.wait(120)
+    threads = start_loops(loops, stop)
+    rearms = arm_until(estop, arm, {arm: rec}, loops, lambda _a, m: m == "admittance", started.is_set, stop)
+    for t in threads:
+        t.join(timeout=seconds + 120)
+    stop.set()
+    estop.undeclare()
+    counters = dict(node.counters)
+    host.close()
+    s.close()
+    conn.send({"arm": arm, "stats": arm_stats(rec, warm, end_seq, dt) if "1" in sim else None,
+               "counters": counters, "rearms": rearms,
+               "sim_cpu_s": (sim.get("1", 0) - sim.get("0", 0)) / 1e9})
+    conn.close()
+
+
+def run_loop_per_arm(stack: LocalStack, cfg_path: str, rate_hz: float, seconds: float, arm_model: str,
+                     hosted: tuple[str, ...], out_dir: Path) -> dict:
+    """:func:`run_loop` with one spawned bench sensor_io process per arm (:func:`arm_worker`); the CPU
+    window runs from both arms' first measured sample to both arms' last, and ``cpu_core_ms_per_cycle``
+    is the CPU of every process of the stack over it divided by its length in dual-arm cycles."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")  # a fresh interpreter per arm: no inherited Zenoh session
+    go = ctx.Event()
+    workers, conns, events, ready = {}, {}, {}, {}
+    for arm in ARMS:
+        parent, child = ctx.Pipe(duplex=False)
+        started, ended, ready[arm] = ctx.Event(), ctx.Event(), ctx.Event()
+        mcap = str(out_dir / f"loop_{arm}.mcap") if "recorder" in hosted else None
+        p = ctx.Process(target=arm_worker, name=f"sensor_io-{arm}", daemon=True,
+                        args=(arm, stack.endpoint, cfg_path, rate_hz, seconds, arm_model, hosted, mcap, ready[arm],
+                              go, started, ended, child))
+        p.start()
+        workers[arm], conns[arm], events[arm] = p, parent, (started, ended)
+    procs = {f"sensor_io-{a}(bench)": psutil.Process(p.pid) for a, p in workers.items()}
+    procs.update({name: psutil.Process(p.pid) for name, p in stack.procs.items() if name != "echo"})
+    limit = time.monotonic() + seconds + 180
+    for arm, r in ready.items():
+        if not r.wait(120):
+            raise RuntimeError(f"the {arm} arm's bench process did not come up")
+    go.set()  # both loops start together, so their measured windows overlap
+    for started, _ in events.values():
+        if not started.wait(max(0.0, limit - time.monotonic())):
+            raise RuntimeError("an arm's loop did not reach its measured window")
+    t0, cpu0 = time.perf_counter(), cpu_seconds(procs)
+    for _, ended in events.values():
+        if not ended.wait(max(0.0, limit - time.monotonic())):
+            raise RuntimeError("an arm's loop did not reach the end of its measured window")
+    t1, cpu1 = time.perf_counter(), cpu_seconds(procs)
+    res = {}
+    for arm, c in conns.items():
+        if not c.poll(max(1.0, limit - time.monotonic())):
+            raise RuntimeError(f"the {arm} arm's bench process sent no result")
+        res[arm] = c.recv()
+        workers[arm].join(30)
+    wall = t1 - t0
+    cycles = wall * rate_hz
+    cpu = {k: cpu1[k] - cpu0[k] for k in procs}
+    cpu_total = sum(cpu.values())
+    sim_s = sum(r["sim_cpu_s"] for r in res.values())
+    n = int(seconds * rate_hz)
+    return {"rate_hz": rate_hz, "seconds": seconds, "cycles": n, "window_wall_s": wall, "cpu_s": cpu,
+            "cpu_core_ms_per_cycle": cpu_total / cycles * 1e3, "cpu_sim_ms_per_cycle": sim_s / n * 1e3,
+            "cpu_cores_used": cpu_total / wall, "sensor_io_counters": {a: r["counters"] for a, r in res.items()},
+            "warmup_rearms": sum(r["rearms"] for r in res.values()), "arm_model": arm_model,
+            "arms": {a: r["stats"] for a, r in res.items()}}
 
 
 def measure(layout: str, rate: float, seconds: float, log_root: Path, arm_model: str = "feedback") -> dict:
@@ -314,14 +435,17 @@ def measure(layout: str, rate: float, seconds: float, log_root: Path, arm_model:
         st = start_stack(log_root / f"loop_logs_{layout}_{int(rate)}",
                          layout_services(layout, str(cfg), Path(tmp) / "loop.mcap"))
         try:
-            hosted = IN_PROCESS.get(layout, ())
+            hosted = IN_PROCESS.get(layout, PER_ARM_PROCESS.get(layout, ()))
             s = zenoh.open(zenoh_config(mode="peer", connect=[st.endpoint]))
             try:
                 remote = tuple(n for n in ("estimator", "reference", "recorder") if n not in hosted)
                 if remote:
                     wait_services(s, list(ARMS), remote, timeout_s=90)
                 hop, hop_idle = hop_baselines(st, s, rate)
-                r = run_loop(st, s, str(cfg), rate, seconds, arm_model, hosted, Path(tmp) / "loop.mcap")
+                if layout in PER_ARM_PROCESS:
+                    r = run_loop_per_arm(st, str(cfg), rate, seconds, arm_model, PER_ARM_PROCESS[layout], Path(tmp))
+                else:
+                    r = run_loop(st, s, str(cfg), rate, seconds, arm_model, hosted, Path(tmp) / "loop.mcap")
             finally:
                 s.close()
         finally:

@@ -45,6 +45,7 @@ from bench.loop import (  # noqa: E402
     IN_PROCESS,
     FeedbackBackend,
     TimedLoop,
+    arm_until,
     bench_sensor_io,
     cpu_seconds,
     median_rows,
@@ -54,8 +55,8 @@ from bench.loop import (  # noqa: E402
 from exo_runtime.discovery import wait_services  # noqa: E402
 from exo_runtime.launcher import LocalStack  # noqa: E402
 from exo_runtime.session import zenoh_config  # noqa: E402
-from exo_ul8 import ARMS, N_JOINTS, SENSORS, keys  # noqa: E402
-from exo_ul8.messages import EStop, JointReference, SensorSample  # noqa: E402
+from exo_ul8 import N_JOINTS, SENSORS, keys  # noqa: E402
+from exo_ul8.messages import JointReference, SensorSample  # noqa: E402
 from exo_ul8.protocol import start_posture  # noqa: E402
 
 LEADER, FOLLOWER = "left", "right"
@@ -127,17 +128,11 @@ def run_mirror(stack: LocalStack, s: zenoh.Session, cfg_path: str, rate_hz: floa
 
     recs[LEADER], recs[FOLLOWER] = new_rec(on_read), new_rec(on_read)
     arms = [(LEADER, LeaderBackend, TimedLoop, recs[LEADER]), (FOLLOWER, FollowerBackend, FollowerLoop, recs[FOLLOWER])]
-    host, node, loops = bench_sensor_io(stack, cfg_path, dt, arms, hosted, out_mcap)
+    host, node, loops = bench_sensor_io(stack.endpoint, cfg_path, dt, arms, hosted, out_mcap)
     estop = s.declare_publisher(keys.ESTOP)  # from another session: the components hosted here hear it
     threads = start_loops(loops, stop)
-    rearms = 0
     want = {LEADER: "admittance", FOLLOWER: "mirror"}
-    while "t0" not in window and not stop.is_set():
-        modes = {a: (recs[a]["mode"][max(recs[a]["mode"])] if recs[a]["mode"] else None) for a in ARMS}
-        if any(m == "hold" or m is None for m in modes.values()) or not all(lp.guard.armed for lp in loops):
-            estop.put(EStop(arm="both", seq=0, t_ns=0, engaged=False, source="bench").encode())
-            rearms += 1
-        time.sleep(0.1)  # the bench's arming cadence, not a synchronisation
+    rearms = arm_until(estop, "both", recs, loops, lambda _a, m: m not in ("hold", None), lambda: "t0" in window, stop)
     for t in threads:
         t.join(timeout=seconds + 120)
     stop.set()
