@@ -9,6 +9,9 @@ line naming the option and the missing permission; a skipped option never stops 
 * ``realtime.policy = "fifo"``: ``SCHED_FIFO`` at ``realtime.priority`` (needs CAP_SYS_NICE or an
   ``rtprio`` limit); ``"other"``: the normal scheduler at ``realtime.nice`` (lowering it below 0 needs
   CAP_SYS_NICE).
+* ``realtime.switch_interval_us``: the interpreter's GIL switch interval (``sys.setswitchinterval``):
+  a thread that wants the GIL while another runs Python code waits up to this long (CPython: 5 ms,
+  five cycles of a 1 kHz loop).
 * ``realtime.lock_memory``: ``mlockall(MCL_CURRENT | MCL_FUTURE)``, only with an unlimited memlock limit
   or as root (with a small limit, MCL_FUTURE would make later allocations fail: skipped instead).
 
@@ -23,6 +26,7 @@ import ctypes.util
 import logging
 import os
 import resource
+import sys
 from typing import Any
 
 from exo_ul8.config import ArmConfig
@@ -31,7 +35,7 @@ from exo_ul8.errors import ConfigError
 log = logging.getLogger(__name__)
 
 ENV = "EXO_REALTIME"
-KEYS = ("policy", "priority", "nice", "cpus", "lock_memory", "spin_us")
+KEYS = ("policy", "priority", "nice", "cpus", "lock_memory", "spin_us", "switch_interval_us")
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 
 
@@ -123,6 +127,11 @@ def apply(cfg: ArmConfig, service: str) -> dict[str, str]:
         else:
             err = _mlockall()
             res["lock_memory"] = "applied" if err == 0 else f"skipped: mlockall failed ({os.strerror(err)})"
+    switch_us = round(float(cfg["realtime.switch_interval_us"]))
+    if switch_us != round(sys.getswitchinterval() * 1e6):
+        # always permitted (an interpreter setting); CPython keeps whole µs, truncated: +0.5 rounds
+        sys.setswitchinterval((switch_us + 0.5) * 1e-6)
+        res["switch_interval_us"] = "applied"
     for k, v in res.items():
         if v.startswith("skipped"):
             log.warning("%s: real-time option realtime.%s %s", service, k, v)

@@ -179,6 +179,9 @@ SPEC: dict[str, Field] = {
     "realtime.lock_memory": Field("bool", False, doc="mlockall(MCL_CURRENT | MCL_FUTURE): no page faults"),
     "realtime.spin_us": Field("float", 0.0, lo=0.0, hi=2000.0, unit="µs",
                               doc="sensor_io: busy-wait this long before each cycle deadline (CPU for accuracy)"),
+    "realtime.switch_interval_us": Field("float", 5000.0, lo=50.0, hi=100000.0, unit="µs",
+                                         doc="the interpreter's GIL switch interval (sys.setswitchinterval): "
+                                             "the longest a waiting thread waits for a busy one; CPython's is 5000"),
 }
 
 SECTIONS = sorted({k.split(".")[0] for k in SPEC})

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 
 import pytest
 
@@ -103,3 +104,16 @@ def test_env_override_is_parsed_and_validated():
 def test_parse_cpus():
     assert realtime.parse_cpus("0,2-3,5") == {0, 2, 3, 5}
     assert realtime.parse_cpus("1") == {1}
+
+
+def test_switch_interval_is_set_in_this_interpreter_and_refused_out_of_range():
+    before = sys.getswitchinterval()
+    try:
+        assert realtime.apply(cfg(switch_interval_us=200.0), "sensor_io") == {"switch_interval_us": "applied"}
+        assert round(sys.getswitchinterval() * 1e6) == 200
+        assert realtime.apply(cfg(switch_interval_us=200.0), "sensor_io") == {}  # already so: nothing to apply
+    finally:
+        sys.setswitchinterval(before)
+    for bad in (10.0, 2e5):
+        with pytest.raises(ConfigError, match=r"realtime\.switch_interval_us"):
+            parse_config({"realtime": {"switch_interval_us": bad}})
