@@ -93,6 +93,28 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
+def _servo_substep(q: list[float], dq: list[float], q_ref: list[float], dq_ref: list[float], tk_s: float,
+                   h_s: float, w2: float, w2x: float,
+                   bounds: tuple[tuple[float, float, float, float, float, float], ...]) -> tuple[list[float], list[float]]:
+    """One semi-implicit Euler substep of the drives (position servos) at ``tk_s`` (s) into the period:
+    ``ddq = w2 (q_ref + dq_ref tk - q) + w2x (dq_ref - dq)`` (rad/s^2, ``w2 = w^2``, ``w2x = 2 w``)
+    saturated, then ``dq`` (rad/s, saturated), then ``q`` (rad; a joint past a hard stop is put on it
+    with ``dq = 0``). ``bounds``: per joint (ddq lo, ddq hi, dq lo, dq hi, q min, q max). Returns the new
+    (q, dq). Python floats: per joint the same IEEE operations in the same order as the former in-place
+    numpy form (elementwise ops round the same), at a fraction of numpy's per-call cost on 7 numbers."""
+    q_out, dq_out = [], []
+    for qj, vj, rj, drj, (alo, ahi, vlo, vhi, qlo, qhi) in zip(q, dq, q_ref, dq_ref, bounds):
+        a = ((drj * tk_s + rj) - qj) * w2 + (drj - vj) * w2x
+        a = min(max(a, alo), ahi)
+        vj = min(max(vj + a * h_s, vlo), vhi)
+        qj = qj + vj * h_s
+        if qj < qlo or qj > qhi:  # hard stop
+            qj, vj = min(max(qj, qlo), qhi), 0.0
+        q_out.append(qj)
+        dq_out.append(vj)
+    return q_out, dq_out
+
+
 class SimArm:
     """Exoskeleton arm + the person wearing it (see the module docstring for the physics)."""
 
@@ -122,7 +144,14 @@ class SimArm:
         self._h_ids = [self.person.frame_ids[SENSOR_FRAMES[s]] for s in SENSORS]
         cuffs = cuff_parameters(self.subject)  # exo_sim.person.CUFFS fitted to the subject
         self._cuff = [(c["k0"], 1.0 / c["d0"] ** 2, c["c"], c["kr"], c["cr"]) for c in (cuffs[s] for s in SENSORS)]
-        self._ddq_lo, self._dq_lo = -self.ddq_max, -self.dq_max
+        #: per joint (ddq lo, ddq hi, dq lo, dq hi, q min, q max) as Python floats for _servo_substep
+        #: (R (3, 3), p (3,) m) of the sensor frames (exo) and attachment frames (person), base frame: views
+        #: into pinocchio's ``data.oMf``, so every forward kinematics refreshes them (no per-substep lookup)
+        self._exo_pose = [(self.exo.data.oMf[i].rotation, self.exo.data.oMf[i].translation) for i in self._e_ids]
+        self._hum_pose = [(self.person.data.oMf[i].rotation, self.person.data.oMf[i].translation)
+                          for i in self._h_ids]
+        self._servo_bounds = tuple(zip((-self.ddq_max).tolist(), self.ddq_max.tolist(), (-self.dq_max).tolist(),
+                                       self.dq_max.tolist(), self.q_min.tolist(), self.q_max.tolist(), strict=True))
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -206,34 +235,17 @@ class SimArm:
         w2, w2x = w * w, 2.0 * w
         q_d0, dq_d = self.intent.q_d - self.intent.dq_d * self.dt_s, self.intent.dq_d
         q, dq = self.q, self.dq
+        if hold:
+            dq[:] = 0.0
+        else:
+            ql, dql, rl, drl = q.tolist(), dq.tolist(), q_ref.tolist(), dq_ref.tolist()
         for k in range(self.n_sub):
             tk = k * h
-            # exoskeleton drives (non-backdrivable position servos), in place on q and dq:
-            # ddq = w^2 (q_ref + dq_ref tk - q) + 2 w (dq_ref - dq), saturated; then dq, q (semi-implicit)
-            if hold:
-                dq[:] = 0.0
-            else:
-                acc = dq_ref * tk
-                acc += q_ref
-                acc -= q
-                acc *= w2
-                vel = dq_ref - dq
-                vel *= w2x
-                acc += vel
-                np.maximum(acc, self._ddq_lo, out=acc)
-                np.minimum(acc, self.ddq_max, out=acc)
-                acc *= h
-                dq += acc
-                np.maximum(dq, self._dq_lo, out=dq)
-                np.minimum(dq, self.dq_max, out=dq)
-                np.multiply(dq, h, out=vel)
-                q += vel
-                bad = q < self.q_min
-                bad |= q > self.q_max
-                if np.count_nonzero(bad):  # hard stops
-                    np.maximum(q, self.q_min, out=q)
-                    np.minimum(q, self.q_max, out=q)
-                    dq[bad] = 0.0
+            # exoskeleton drives (non-backdrivable position servos); braked: dq = 0, q frozen
+            if not hold:
+                ql, dql = _servo_substep(ql, dql, rl, drl, tk, h, w2, w2x, self._servo_bounds)
+                q[:] = ql
+                dq[:] = dql
             # person (semi-implicit Euler on the forces of the current state)
             qd_t = q_d0 + dq_d * (tk + h)
             self.muscle_torque = self.muscles.torque(self._g_h, self.human_q, self.human_dq, qd_t, dq_d, t0_s + tk)
@@ -251,13 +263,11 @@ class SimArm:
         me, de = self.exo.model, self.exo.data
         pin.forwardKinematics(me, de, self.q, self.dq)
         pin.updateFramePlacements(me, de)
-        self._exo_pose = [(de.oMf[i].rotation, de.oMf[i].translation) for i in self._e_ids]
         self._exo_vel = [pin.getFrameVelocity(me, de, i, _LWA).vector for i in self._e_ids]
         mh, dh = self.person.model, self.person.data
         pin.computeJointJacobians(mh, dh, self.human_q)
         pin.forwardKinematics(mh, dh, self.human_q, self.human_dq)
         pin.updateFramePlacements(mh, dh)
-        self._hum_pose = [(dh.oMf[i].rotation, dh.oMf[i].translation) for i in self._h_ids]
         self._hum_vel = [pin.getFrameVelocity(mh, dh, i, _LWA).vector for i in self._h_ids]
         self._hum_jac = [pin.getFrameJacobian(mh, dh, i, _LWA) for i in self._h_ids]
         self._g_h = pin.computeGeneralizedGravity(mh, dh, self.human_q).copy()

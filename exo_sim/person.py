@@ -436,6 +436,7 @@ class Muscles:
         self.D = subject.co_contraction * np.array(subject.damping_nms_per_rad, dtype=float)
         self.tau_pos, self.tau_neg = strength_limits(subject)
         self.lead_pos, self.lead_neg = subject.lead_effort * self.tau_pos, subject.lead_effort * self.tau_neg
+        self._lead_lo, self._tau_lo = -self.lead_neg, -self.tau_neg
         self.v = subject.variability
         self.rng = rng
         self.scale = float(variability) if rng is not None else 0.0
@@ -458,8 +459,18 @@ class Muscles:
 
     def torque(self, gravity: np.ndarray, q: np.ndarray, dq: np.ndarray, q_d: np.ndarray,
                dq_d: np.ndarray, t_s: float = 0.0) -> np.ndarray:
-        lead = np.clip(self.K * (q_d - q) + self.D * (dq_d - dq), -self.lead_neg, self.lead_pos)
+        """Muscle torque (7,) N·m at joint angles ``q`` (rad) / velocities ``dq`` (rad/s) toward the intent
+        ``q_d``, ``dq_d``, with the person's gravity torque ``gravity`` (N·m) at time ``t_s`` (s). Fresh array.
+        np.maximum then np.minimum: the values of np.clip (finite inputs, lo <= hi) at a fraction of its
+        per-call cost (called every physics substep)."""
+        lead = self.K * (q_d - q)
+        lead += self.D * (dq_d - dq)
+        np.maximum(lead, self._lead_lo, out=lead)
+        np.minimum(lead, self.lead_pos, out=lead)
         tau = gravity + lead
         if self.scale > 0.0:
-            tau = tau * self._gain + self.tremor_amp * np.sin(self._w * t_s + self.phase)
-        return np.clip(tau, -self.tau_neg, self.tau_pos)
+            tau *= self._gain
+            tau += self.tremor_amp * np.sin(self._w * t_s + self.phase)
+        np.maximum(tau, self._tau_lo, out=tau)
+        np.minimum(tau, self.tau_pos, out=tau)
+        return tau

@@ -312,3 +312,21 @@ def test_physics_step_is_within_its_accuracy_bound_of_a_finer_integration():
     tip_fine, force_fine = run(16)
     assert np.abs(tip - tip_fine).max() < 0.06e-3  # m
     assert np.abs(force - force_fine).max() < 0.15  # N
+
+
+def test_cached_frame_poses_follow_the_kinematics():
+    """SimArm keeps views into pinocchio's data.oMf (no per-substep lookup): after steps they are the
+    poses of the current state, not of the state they were taken at."""
+    from exo_ul8.model import SENSOR_FRAMES
+
+    sim = SimArm("right", CFG["right"], subject="S1", seed=4)
+    sim.set_cue(target_positions("right")[3], 0.5, 0)
+    for k in range(30):
+        sim.step(start_posture("right") + 0.003 * k, 0.3 * np.ones(7), False)
+    exo = ArmModel.load("right")
+    poses = [[(R.copy(), p.copy()) for R, p in sim._exo_pose], [(R.copy(), p.copy()) for R, p in sim._hum_pose]]
+    for i, s in enumerate(SENSORS):   # the references after the copies: person.frame_pose rewrites sim's data
+        for (R, p), model, q in ((poses[0][i], exo, sim.q), (poses[1][i], sim.person, sim.human_q)):
+            R_ref, p_ref = model.frame_pose(q, SENSOR_FRAMES[s])
+            np.testing.assert_array_equal(R, R_ref)
+            np.testing.assert_array_equal(p, p_ref)
