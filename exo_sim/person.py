@@ -352,6 +352,8 @@ class Intent:
         self.dq_d = np.zeros(N_JOINTS)
         self.goal_m = model.tip_position(self.q_d)
         self._tip_id = model.frame_ids["tip"]
+        #: the intent's joint range (rad): the model's limits widened by 5 degrees
+        self._q_lo, self._q_hi = model.q_min - math.radians(5), model.q_max + math.radians(5)
         self.target_m: np.ndarray | None = None
         self._p0 = self.goal_m.copy()
         self._pf = self.goal_m.copy()
@@ -413,12 +415,15 @@ class Intent:
                     self.goal_m = self.goal_m + v_goal * dt_s
         m, d = self.model.model, self.model.data
         q = self.q_d
-        pin.framesForwardKinematics(m, d, q)
-        err = self.goal_m - d.oMf[self._tip_id].translation
+        # computeFrameJacobian runs the forward kinematics of the tip's chain and sets data.oMf[tip] (the
+        # same placement framesForwardKinematics computes): one pass for both
         J = pin.computeFrameJacobian(m, d, q, self._tip_id, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)[:3]
+        err = self.goal_m - d.oMf[self._tip_id].translation
         # velocity map (DLS, small damping) plus the position error step: stays on the plan
         dq = dls_ik_step(J, v_goal * dt_s + err, q, self.q_pref, damping_m=0.01, posture_gain=0.02)
-        q_new = np.clip(q + dq, self.model.q_min - math.radians(5), self.model.q_max + math.radians(5))
+        q_new = q + dq
+        np.maximum(q_new, self._q_lo, out=q_new)   # np.clip's values at a fraction of its per-call cost
+        np.minimum(q_new, self._q_hi, out=q_new)
         self.dq_d = (q_new - q) / dt_s if dt_s > 0 else np.zeros(N_JOINTS)
         self.q_d = q_new
 

@@ -171,17 +171,21 @@ def test_reach_intent_gives_torques_with_the_sign_of_the_intended_motion(side, t
 
 
 def test_positive_admittance_moves_the_exo_toward_the_target():
-    """Crude admittance on the true joint torque (dq_ref = k Γ): the exo's tip approaches the target."""
+    """Crude admittance on the true joint torque (dq_ref = k Γ): the exo's tip approaches the target.
+    This loop (no estimator, no filter) amplifies a rounding difference about tenfold every 0.2 s, so
+    one late sample of the distance is at the mercy of the last bit of any operation (0.020 or 0.030 m
+    from an SVD or a closed-form pseudo-inverse); its mean over the last 2 s is not (0.0190 / 0.0189 m)."""
     sim = SimArm("right", CFG["right"], subject="S1")
     target = target_positions("right")[6]
     sim.set_cue(target, 2.0, 0)
     d0 = np.linalg.norm(sim.tip_position() - target)
-    q_ref = sim.q.copy()
+    q_ref, dist = sim.q.copy(), []
     for _ in range(400):
         dq_ref = 0.3 * sim.true_joint_torque()
         sim.step(q_ref, dq_ref, False)
         q_ref = q_ref + sim.dt_s * dq_ref
-    assert np.linalg.norm(sim.tip_position() - target) < 0.2 * d0
+        dist.append(np.linalg.norm(sim.tip_position() - target))
+    assert np.mean(dist[-200:]) < 0.2 * d0
 
 
 @pytest.mark.parametrize("rate_hz", [100.0, 1000.0])
