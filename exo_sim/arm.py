@@ -23,7 +23,8 @@ from the new velocities):
   the exo's sensor frame, misaligned by a few mm) is tied to the exo's sensor frame by a
   translational spring-damper with tissue stiffening ``k = k0 (1 + (d/d0)^2)`` and a small
   rotational spring-damper (:data:`exo_sim.person.CUFFS`). The straps are tightened at
-  :meth:`SimArm.reset` (zero force in the relaxed start posture: the rest offset is recorded then).
+  :meth:`SimArm.reset` (zero force in the relaxed start posture: the rest offset is recorded then, as
+  the strap point, a frame fixed to the exo's sensor frame where the attachment frame is at reset).
 * **Sensors** (ATI Mini40 SI-80-4: +-80 N in x/y, +-240 N in z, +-4 N·m): the wrench the person applies
   to the exoskeleton at each cuff, about and in the sensor frame (LOCAL), plus white noise
   (force std ``sim.sensor_noise`` N, torque std ``0.05 m x`` that, the Mini40's torque/force range
@@ -75,8 +76,11 @@ SENSOR_RANGE = np.array([80.0, 80.0, 240.0, 4.0, 4.0, 4.0])
 TORQUE_NOISE_ARM_M = 0.05
 #: bias random walk (per sqrt(s)) of [force (N), torque (N·m)] components
 BIAS_WALK = np.array([0.01, 0.01, 0.01, 0.0005, 0.0005, 0.0005])
+_SENSOR_LO = -SENSOR_RANGE
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+#: cyclic index permutations of a 3-vector's components (for _cross_rows)
+_NEXT, _PREV = np.array([1, 2, 0]), np.array([2, 0, 1])
 
 
 #: s of a continuous hold after which the simulated person gives up the current move and relaxes in
@@ -85,17 +89,18 @@ _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 GIVE_UP_S = 2.0
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """3-vector cross product (np.cross costs ~15 us per call, this ~1 us: Python floats, the same
-    IEEE products and differences as on numpy scalars, at a third of their cost)."""
-    a0, a1, a2 = a.tolist()
-    b0, b1, b2 = b.tolist()
-    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross products of two (n, 3) arrays: ``a[:, (1, 2, 0)] b[:, (2, 0, 1)] - a[:, (2, 0, 1)]
+    b[:, (1, 2, 0)]``, the same products and differences as np.cross at a seventh of its cost."""
+    return a.take(_NEXT, axis=1) * b.take(_PREV, axis=1) - a.take(_PREV, axis=1) * b.take(_NEXT, axis=1)
+
+
+#: per joint (ddq lo, ddq hi, dq lo, dq hi, q min, q max) of the drives (rad/s^2, rad/s, rad)
+ServoBounds = tuple[tuple[float, float, float, float, float, float], ...]
 
 
 def _servo_substep(q: list[float], dq: list[float], q_ref: list[float], dq_ref: list[float], tk_s: float,
-                   h_s: float, w2: float, w2x: float,
-                   bounds: tuple[tuple[float, float, float, float, float, float], ...]) -> tuple[list[float], list[float]]:
+                   h_s: float, w2: float, w2x: float, bounds: ServoBounds) -> tuple[list[float], list[float]]:
     """One semi-implicit Euler substep of the drives (position servos) at ``tk_s`` (s) into the period:
     ``ddq = w2 (q_ref + dq_ref tk - q) + w2x (dq_ref - dq)`` (rad/s^2, ``w2 = w^2``, ``w2x = 2 w``)
     saturated, then ``dq`` (rad/s, saturated), then ``q`` (rad; a joint past a hard stop is put on it
@@ -103,7 +108,7 @@ def _servo_substep(q: list[float], dq: list[float], q_ref: list[float], dq_ref: 
     (q, dq). Python floats: per joint the same IEEE operations in the same order as the former in-place
     numpy form (elementwise ops round the same), at a fraction of numpy's per-call cost on 7 numbers."""
     q_out, dq_out = [], []
-    for qj, vj, rj, drj, (alo, ahi, vlo, vhi, qlo, qhi) in zip(q, dq, q_ref, dq_ref, bounds):
+    for qj, vj, rj, drj, (alo, ahi, vlo, vhi, qlo, qhi) in zip(q, dq, q_ref, dq_ref, bounds, strict=True):
         a = ((drj * tk_s + rj) - qj) * w2 + (drj - vj) * w2x
         a = min(max(a, alo), ahi)
         vj = min(max(vj + a * h_s, vlo), vhi)
@@ -139,17 +144,30 @@ class SimArm:
         self.ddq_max = DRIVE_ACCEL_FACTOR * np.asarray(cfg["limits.ddq_max"], dtype=float)
         self.q_min, self.q_max = self.exo.q_min, self.exo.q_max
         noise = float(cfg["sim.sensor_noise"])
+        self._bias_step = BIAS_WALK * math.sqrt(self.dt_s)       # bias random-walk std per period
         self.noise_std = noise * np.array([1.0, 1.0, 1.0, TORQUE_NOISE_ARM_M, TORQUE_NOISE_ARM_M, TORQUE_NOISE_ARM_M])
         self._e_ids = [self.exo.frame_ids[SENSOR_FRAMES[s]] for s in SENSORS]
         self._h_ids = [self.person.frame_ids[SENSOR_FRAMES[s]] for s in SENSORS]
+        # the cuffs' physics runs on a private copy of the exo's model with one more frame per cuff, the
+        # strap point: the person's attachment frame at reset, fixed to the exo's sensor frame (placed
+        # at reset); pinocchio then gives its pose and velocity (the strap point's motion) directly
+        self._cuff_model = pin.Model(self.exo.model)
+        self._s_ids = [self._cuff_model.addFrame(pin.Frame(
+            f"{s}_strap", self._cuff_model.frames[i].parentJoint, i, self._cuff_model.frames[i].placement,
+            pin.FrameType.OP_FRAME)) for s, i in zip(SENSORS, self._e_ids, strict=True)]
+        self._cuff_data = self._cuff_model.createData()
         cuffs = cuff_parameters(self.subject)  # exo_sim.person.CUFFS fitted to the subject
-        self._cuff = [(c["k0"], 1.0 / c["d0"] ** 2, c["c"], c["kr"], c["cr"]) for c in (cuffs[s] for s in SENSORS)]
+        # per cuff (rows upper, forearm, handle), as (3, 1) columns to scale the (3, 3) per-cuff vectors
+        k0, d0, c, kr, cr = (np.array([[cuffs[s][k]] for s in SENSORS]) for k in ("k0", "d0", "c", "kr", "cr"))
+        self._k0, self._inv_d0sq, self._c, self._kr, self._cr = k0, 1.0 / d0**2, c, kr, cr
+        #: (R (3, 3), p (3,) m) of the sensor frames and strap points (exo) and of the attachment frames
+        #: (person), base frame: views into pinocchio's ``data.oMf``, so every forward kinematics refreshes
+        #: them (no per-substep lookup)
+        oMf_c, oMf_h = self._cuff_data.oMf, self.person.data.oMf
+        self._exo_pose = [(oMf_c[i].rotation, oMf_c[i].translation) for i in self._e_ids]
+        self._strap_pose = [(oMf_c[i].rotation, oMf_c[i].translation) for i in self._s_ids]
+        self._hum_pose = [(oMf_h[i].rotation, oMf_h[i].translation) for i in self._h_ids]
         #: per joint (ddq lo, ddq hi, dq lo, dq hi, q min, q max) as Python floats for _servo_substep
-        #: (R (3, 3), p (3,) m) of the sensor frames (exo) and attachment frames (person), base frame: views
-        #: into pinocchio's ``data.oMf``, so every forward kinematics refreshes them (no per-substep lookup)
-        self._exo_pose = [(self.exo.data.oMf[i].rotation, self.exo.data.oMf[i].translation) for i in self._e_ids]
-        self._hum_pose = [(self.person.data.oMf[i].rotation, self.person.data.oMf[i].translation)
-                          for i in self._h_ids]
         self._servo_bounds = tuple(zip((-self.ddq_max).tolist(), self.ddq_max.tolist(), (-self.dq_max).tolist(),
                                        self.dq_max.tolist(), self.q_min.tolist(), self.q_max.tolist(), strict=True))
         self.reset()
@@ -168,7 +186,9 @@ class SimArm:
         self.human_q = q0.copy()
         self.human_dq = np.zeros(N_JOINTS)
         self._rng = np.random.default_rng(self._noise_seed)
-        self.bias = {s: np.zeros(6) for s in SENSORS}
+        self._bias = np.zeros((len(SENSORS), 6))
+        #: sensor bias (6,) N, N·m per sensor (rows of one (3, 6) array, advanced in place)
+        self.bias = dict(zip(SENSORS, self._bias, strict=True))
         motor = np.random.default_rng(self._motor_seed)
         self.muscles = Muscles(self.subject, motor, self.variability)
         self.intent = Intent(self.person, self.subject, q0, motor, self.variability)
@@ -176,16 +196,13 @@ class SimArm:
         #: how long (s) the drives have been braked without a break (see GIVE_UP_S)
         self.held_s = 0.0
         self.muscle_torque = np.zeros(N_JOINTS)
-        # strap the cuffs: rest offset of the human attachment from the exo sensor frame, in the sensor frame
-        self._rest_p = [np.zeros(3)] * 3
-        self._rest_R = [np.eye(3)] * 3
+        # strap the cuffs: each strap point is where the person's attachment frame is now, fixed to the
+        # exo's sensor frame (the placement is relative to the sensor frame's parent joint)
         self._kinematics()
-        self._rest_p, self._rest_R = [], []
-        for i in range(3):
-            Re, pe = self._exo_pose[i]
-            Rh, ph = self._hum_pose[i]
-            self._rest_p.append(Re.T @ (ph - pe))
-            self._rest_R.append(Re.T @ Rh)
+        frames, oMf_c, oMf_h = self._cuff_model.frames, self._cuff_data.oMf, self.person.data.oMf
+        for e, s_id, h in zip(self._e_ids, self._s_ids, self._h_ids, strict=True):
+            frames[s_id].placement = frames[e].placement * oMf_c[e].actInv(oMf_h[h])
+        self._kinematics()
         self._evaluate()
         self._measure(noise=False)
 
@@ -260,65 +277,73 @@ class SimArm:
 
     # ------------------------------------------------------------------ physics internals
     def _kinematics(self) -> None:
-        me, de = self.exo.model, self.exo.data
-        pin.forwardKinematics(me, de, self.q, self.dq)
-        pin.updateFramePlacements(me, de)
-        self._exo_vel = [pin.getFrameVelocity(me, de, i, _LWA).vector for i in self._e_ids]
+        """Forward kinematics of the exo (with the strap points) and of the person at the current state:
+        poses (the views), strap and attachment velocities (3, 6) [v, w] m/s, rad/s (world axes, at the
+        frame origins), the person's attachment Jacobians (3, 6, 7) and gravity torque (7,) N·m."""
+        mc, dc = self._cuff_model, self._cuff_data
+        pin.forwardKinematics(mc, dc, self.q, self.dq)
+        pin.updateFramePlacements(mc, dc)
+        self._strap_vel = np.array([pin.getFrameVelocity(mc, dc, i, _LWA).vector for i in self._s_ids])
         mh, dh = self.person.model, self.person.data
         pin.computeJointJacobians(mh, dh, self.human_q)
         pin.forwardKinematics(mh, dh, self.human_q, self.human_dq)
         pin.updateFramePlacements(mh, dh)
-        self._hum_vel = [pin.getFrameVelocity(mh, dh, i, _LWA).vector for i in self._h_ids]
-        self._hum_jac = [pin.getFrameJacobian(mh, dh, i, _LWA) for i in self._h_ids]
+        self._hum_vel = np.array([pin.getFrameVelocity(mh, dh, i, _LWA).vector for i in self._h_ids])
+        self._hum_jac = np.array([pin.getFrameJacobian(mh, dh, i, _LWA) for i in self._h_ids])
         self._g_h = pin.computeGeneralizedGravity(mh, dh, self.human_q).copy()
 
     def _evaluate(self, full: bool = True) -> None:
         """Cuff wrenches at the current state: on the person (joint torques) always; with ``full`` also
         on the exo (sensor frame, truth) and the power the person puts into the exo at each cuff (only
-        the last substep of a period needs them)."""
-        tau_h = np.zeros(N_JOINTS)
-        if full:
-            self.cuff_wrench: dict[str, np.ndarray] = {}
-            self.cuff_power: dict[str, float] = {}
-            self.cuff_displacement: dict[str, float] = {}
-        for i, s in enumerate(SENSORS):
-            k0, inv_d0sq, c, kr, cr = self._cuff[i]
-            Re, pe = self._exo_pose[i]
-            Rh, ph = self._hum_pose[i]
-            ve, vh = self._exo_vel[i], self._hum_vel[i]       # [v, w] at the frame origins, world axes
-            r0 = Re @ self._rest_p[i]                          # strap point from the sensor origin (world)
-            d = ph - pe - r0
-            dd = float(d @ d)
-            v_att = ve[:3] + _cross(ve[3:], r0)
-            f_h = -(k0 * (1.0 + dd * inv_d0sq)) * d - c * (vh[:3] - v_att)     # exo -> person (N, world)
-            t_h = kr * pin.log3(Re @ self._rest_R[i] @ Rh.T) + cr * (ve[3:] - vh[3:])  # exo -> person (N·m)
-            tau_h += self._hum_jac[i].T @ np.concatenate((f_h, t_h))
-            if not full:
-                continue
-            m_e = _cross(f_h, r0) - t_h                        # person -> exo moment about the sensor origin
-            self.cuff_wrench[s] = np.concatenate((-(f_h @ Re), m_e @ Re))   # in the sensor frame
-            self.cuff_power[s] = -float(f_h @ v_att + t_h @ ve[3:])
-            self.cuff_displacement[s] = math.sqrt(dd)
-        self._tau_cuff_h = tau_h
+        the last substep of a period needs them). The three cuffs at once, as rows of (3, 3) arrays: a
+        numpy call costs the same on 3 or 9 numbers."""
+        d = np.array([p for _, p in self._hum_pose])
+        d -= np.array([p for _, p in self._strap_pose])           # strap point -> attachment (m, world)
+        dd = (d * d).sum(axis=1, keepdims=True)                     # |d|^2 per cuff, (3, 1)
+        dv = self._hum_vel - self._strap_vel                        # attachment - strap point [v, w]
+        f_h = -(self._k0 * (1.0 + dd * self._inv_d0sq)) * d - self._c * dv[:, :3]   # exo -> person (N, world)
+        R_s, R_h = np.array([R for R, _ in self._strap_pose]), np.array([R for R, _ in self._hum_pose])
+        R_err = R_s @ R_h.transpose(0, 2, 1)
+        t_h = self._kr * np.array([pin.log3(R) for R in R_err]) - self._cr * dv[:, 3:]  # exo -> person (N·m)
+        w_h = np.concatenate((f_h, t_h), axis=1)                    # (3, 6)
+        # sum_s J_s^T w_s as one (18, 7)^T (18,) product
+        self._tau_cuff_h = self._hum_jac.reshape(len(SENSORS) * 6, N_JOINTS).T @ w_h.reshape(-1)
+        if not full:
+            return
+        # on the exo: the person's force at the strap point, its moment about the sensor origin
+        r0 = np.array([p for _, p in self._strap_pose])
+        r0 -= np.array([p for _, p in self._exo_pose])            # strap point from the sensor origin (world)
+        m_e = _cross_rows(f_h, r0) - t_h                           # person -> exo moment about the sensor origin
+        R_e = np.array([R for R, _ in self._exo_pose])
+        wrench = np.concatenate((-(f_h[:, None, :] @ R_e)[:, 0], (m_e[:, None, :] @ R_e)[:, 0]), axis=1)
+        self._cuff_wrench = wrench                                 # (3, 6) in the sensor frames
+        self.cuff_wrench: dict[str, np.ndarray] = dict(zip(SENSORS, wrench, strict=True))
+        # power person -> exo: -(f . v_att + t . w_e) = -(w_h . [v_att, w_e])
+        self.cuff_power: dict[str, float] = dict(zip(SENSORS, (-(w_h * self._strap_vel).sum(axis=1)).tolist(),
+                                                     strict=True))
+        self.cuff_displacement: dict[str, float] = dict(zip(SENSORS, np.sqrt(dd[:, 0]).tolist(), strict=True))
 
     def _measure(self, noise: bool) -> None:
         """The sensors' reading of the cuff wrenches: + bias random walk + white noise (one draw of
         3 x (6 bias + 6 noise) normals: the same stream, in the same order, as one draw per vector),
         clipped to the calibrated range (``FLAG_SATURATED`` beyond it)."""
-        w = np.array([self.cuff_wrench[s] for s in SENSORS])  # (3, 6)
+        w = self._cuff_wrench.copy()                               # (3, 6)
         if noise:
             z = self._rng.standard_normal(6 * 2 * len(SENSORS)).reshape(len(SENSORS), 2, 6)
-            bias = np.array([self.bias[s] for s in SENSORS])
-            bias += (BIAS_WALK * math.sqrt(self.dt_s)) * z[:, 0]
-            self.bias = {s: bias[i] for i, s in enumerate(SENSORS)}
-            w += bias
-            w += self.noise_std * z[:, 1]
+            step = z[:, 0]
+            step *= self._bias_step
+            self._bias += step                                     # in place: self.bias's rows follow
+            w += self._bias
+            noise_w = z[:, 1]
+            noise_w *= self.noise_std
+            w += noise_w
         sat = np.abs(w) > SENSOR_RANGE
-        np.maximum(w, -SENSOR_RANGE, out=w)
+        np.maximum(w, _SENSOR_LO, out=w)
         np.minimum(w, SENSOR_RANGE, out=w)
         self._sample = {"t_ns": self.t_ns, "q": self.q.copy(), "dq": self.dq.copy(),
-                        "wrench": {s: w[i] for i, s in enumerate(SENSORS)},
-                        "flags": {s: FLAG_SATURATED if sat[i].any() else 0 for i, s in enumerate(SENSORS)}}
+                        "wrench": dict(zip(SENSORS, w, strict=True)),
+                        "flags": {s: FLAG_SATURATED if f else 0
+                                  for s, f in zip(SENSORS, sat.any(axis=1).tolist(), strict=True)}}
 
     # ------------------------------------------------------------------ outputs
     def sample(self, seq: int = 0) -> SensorSample:

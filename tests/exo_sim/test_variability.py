@@ -99,7 +99,7 @@ def test_own_pace_cuffs_and_co_contraction_per_subject():
         assert np.allclose(sim.muscles.K, k * np.array(sub.stiffness_nm_per_rad))
         assert np.allclose(sim.muscles.D, k * np.array(sub.damping_nms_per_rad))
         for i, (s, m) in enumerate(zip(("upper", "forearm", "handle"), sub.cuff_scale, strict=True)):
-            assert sim._cuff[i][0] == CUFFS[s]["k0"] * m and cuff_parameters(sub)[s]["d0"] == CUFFS[s]["d0"]
+            assert sim._k0[i, 0] == CUFFS[s]["k0"] * m and cuff_parameters(sub)[s]["d0"] == CUFFS[s]["d0"]
     follow = replace(SUBJECTS["S1"], movement_time_s=0.0)  # 0: spread the reach over the cue
     from exo_sim.person import Intent
 
