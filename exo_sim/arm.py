@@ -109,12 +109,16 @@ def _servo_substep(q: list[float], dq: list[float], q_ref: list[float], dq_ref: 
     numpy form (elementwise ops round the same), at a fraction of numpy's per-call cost on 7 numbers."""
     q_out, dq_out = [], []
     for qj, vj, rj, drj, (alo, ahi, vlo, vhi, qlo, qhi) in zip(q, dq, q_ref, dq_ref, bounds, strict=True):
+        # saturations as comparisons (np.maximum then np.minimum's values, without two calls per clip)
         a = ((drj * tk_s + rj) - qj) * w2 + (drj - vj) * w2x
-        a = min(max(a, alo), ahi)
-        vj = min(max(vj + a * h_s, vlo), vhi)
+        a = alo if a < alo else ahi if a > ahi else a
+        vj = vj + a * h_s
+        vj = vlo if vj < vlo else vhi if vj > vhi else vj
         qj = qj + vj * h_s
-        if qj < qlo or qj > qhi:  # hard stop
-            qj, vj = min(max(qj, qlo), qhi), 0.0
+        if qj < qlo:  # hard stops
+            qj, vj = qlo, 0.0
+        elif qj > qhi:
+            qj, vj = qhi, 0.0
         q_out.append(qj)
         dq_out.append(vj)
     return q_out, dq_out
