@@ -352,6 +352,8 @@ class Intent:
         self.dq_d = np.zeros(N_JOINTS)
         self.goal_m = model.tip_position(self.q_d)
         self._tip_id = model.frame_ids["tip"]
+        #: the intent's joint range (rad): the model's limits widened by 5 degrees
+        self._q_lo, self._q_hi = model.q_min - math.radians(5), model.q_max + math.radians(5)
         self.target_m: np.ndarray | None = None
         self._p0 = self.goal_m.copy()
         self._pf = self.goal_m.copy()
@@ -413,12 +415,15 @@ class Intent:
                     self.goal_m = self.goal_m + v_goal * dt_s
         m, d = self.model.model, self.model.data
         q = self.q_d
-        pin.framesForwardKinematics(m, d, q)
-        err = self.goal_m - d.oMf[self._tip_id].translation
+        # computeFrameJacobian runs the forward kinematics of the tip's chain and sets data.oMf[tip] (the
+        # same placement framesForwardKinematics computes): one pass for both
         J = pin.computeFrameJacobian(m, d, q, self._tip_id, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)[:3]
+        err = self.goal_m - d.oMf[self._tip_id].translation
         # velocity map (DLS, small damping) plus the position error step: stays on the plan
         dq = dls_ik_step(J, v_goal * dt_s + err, q, self.q_pref, damping_m=0.01, posture_gain=0.02)
-        q_new = np.clip(q + dq, self.model.q_min - math.radians(5), self.model.q_max + math.radians(5))
+        q_new = q + dq
+        np.maximum(q_new, self._q_lo, out=q_new)   # np.clip's values at a fraction of its per-call cost
+        np.minimum(q_new, self._q_hi, out=q_new)
         self.dq_d = (q_new - q) / dt_s if dt_s > 0 else np.zeros(N_JOINTS)
         self.q_d = q_new
 
@@ -436,6 +441,7 @@ class Muscles:
         self.D = subject.co_contraction * np.array(subject.damping_nms_per_rad, dtype=float)
         self.tau_pos, self.tau_neg = strength_limits(subject)
         self.lead_pos, self.lead_neg = subject.lead_effort * self.tau_pos, subject.lead_effort * self.tau_neg
+        self._lead_lo, self._tau_lo = -self.lead_neg, -self.tau_neg
         self.v = subject.variability
         self.rng = rng
         self.scale = float(variability) if rng is not None else 0.0
@@ -458,8 +464,18 @@ class Muscles:
 
     def torque(self, gravity: np.ndarray, q: np.ndarray, dq: np.ndarray, q_d: np.ndarray,
                dq_d: np.ndarray, t_s: float = 0.0) -> np.ndarray:
-        lead = np.clip(self.K * (q_d - q) + self.D * (dq_d - dq), -self.lead_neg, self.lead_pos)
+        """Muscle torque (7,) N·m at joint angles ``q`` (rad) / velocities ``dq`` (rad/s) toward the intent
+        ``q_d``, ``dq_d``, with the person's gravity torque ``gravity`` (N·m) at time ``t_s`` (s). Fresh array.
+        np.maximum then np.minimum: the values of np.clip (finite inputs, lo <= hi) at a fraction of its
+        per-call cost (called every physics substep)."""
+        lead = self.K * (q_d - q)
+        lead += self.D * (dq_d - dq)
+        np.maximum(lead, self._lead_lo, out=lead)
+        np.minimum(lead, self.lead_pos, out=lead)
         tau = gravity + lead
         if self.scale > 0.0:
-            tau = tau * self._gain + self.tremor_amp * np.sin(self._w * t_s + self.phase)
-        return np.clip(tau, -self.tau_neg, self.tau_pos)
+            tau *= self._gain
+            tau += self.tremor_amp * np.sin(self._w * t_s + self.phase)
+        np.maximum(tau, self._tau_lo, out=tau)
+        np.minimum(tau, self.tau_pos, out=tau)
+        return tau

@@ -171,17 +171,21 @@ def test_reach_intent_gives_torques_with_the_sign_of_the_intended_motion(side, t
 
 
 def test_positive_admittance_moves_the_exo_toward_the_target():
-    """Crude admittance on the true joint torque (dq_ref = k Γ): the exo's tip approaches the target."""
+    """Crude admittance on the true joint torque (dq_ref = k Γ): the exo's tip approaches the target.
+    This loop (no estimator, no filter) amplifies a rounding difference about tenfold every 0.2 s, so
+    one late sample of the distance is at the mercy of the last bit of any operation (0.020 or 0.030 m
+    from an SVD or a closed-form pseudo-inverse); its mean over the last 2 s is not (0.0190 / 0.0189 m)."""
     sim = SimArm("right", CFG["right"], subject="S1")
     target = target_positions("right")[6]
     sim.set_cue(target, 2.0, 0)
     d0 = np.linalg.norm(sim.tip_position() - target)
-    q_ref = sim.q.copy()
+    q_ref, dist = sim.q.copy(), []
     for _ in range(400):
         dq_ref = 0.3 * sim.true_joint_torque()
         sim.step(q_ref, dq_ref, False)
         q_ref = q_ref + sim.dt_s * dq_ref
-    assert np.linalg.norm(sim.tip_position() - target) < 0.2 * d0
+        dist.append(np.linalg.norm(sim.tip_position() - target))
+    assert np.mean(dist[-200:]) < 0.2 * d0
 
 
 @pytest.mark.parametrize("rate_hz", [100.0, 1000.0])
@@ -312,3 +316,21 @@ def test_physics_step_is_within_its_accuracy_bound_of_a_finer_integration():
     tip_fine, force_fine = run(16)
     assert np.abs(tip - tip_fine).max() < 0.06e-3  # m
     assert np.abs(force - force_fine).max() < 0.15  # N
+
+
+def test_cached_frame_poses_follow_the_kinematics():
+    """SimArm keeps views into pinocchio's data.oMf (no per-substep lookup): after steps they are the
+    poses of the current state, not of the state they were taken at."""
+    from exo_ul8.model import SENSOR_FRAMES
+
+    sim = SimArm("right", CFG["right"], subject="S1", seed=4)
+    sim.set_cue(target_positions("right")[3], 0.5, 0)
+    for k in range(30):
+        sim.step(start_posture("right") + 0.003 * k, 0.3 * np.ones(7), False)
+    exo = ArmModel.load("right")
+    poses = [[(R.copy(), p.copy()) for R, p in sim._exo_pose], [(R.copy(), p.copy()) for R, p in sim._hum_pose]]
+    for i, s in enumerate(SENSORS):   # the references after the copies: person.frame_pose rewrites sim's data
+        for (R, p), model, q in ((poses[0][i], exo, sim.q), (poses[1][i], sim.person, sim.human_q)):
+            R_ref, p_ref = model.frame_pose(q, SENSOR_FRAMES[s])
+            np.testing.assert_array_equal(R, R_ref)
+            np.testing.assert_array_equal(p, p_ref)
