@@ -13,16 +13,18 @@ first sample (q_ref starts at the first sample's q).
 Both arms' pipelines are independent, so with ``--jobs 2`` (the default where a recording holds both
 arms, ``fork`` exists and the machine has a core to spare: :func:`_jobs`) each arm runs in its own process,
 forked after the imports and the schedule: a worker reads its arm's samples and returns the encoded
-torques and references; the parent walks the recording in its log-time order and writes the same
-records in the same order as ``--jobs 1`` (the output file is byte-identical; tested). A sample whose
-``arm`` field is not its topic's arm (which ``--jobs 1`` would feed to the other arm's pipeline) makes
-the parallel pass give way to a ``--jobs 1`` pass.
+torques and references with each sample's log time and file position; the parent merges them by (log time,
+position), the order ``--jobs 1`` reads the samples in (:mod:`services.replay.reader`), and writes the same
+records in the same order (the output file is byte-identical; tested) without reading the file again. A
+sample whose ``arm`` field is not its topic's arm (which ``--jobs 1`` would feed to the other arm's
+pipeline), or a file without a chunk index, makes the parallel pass give way to a ``--jobs 1`` pass.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import heapq
 import logging
 import multiprocessing
 import os
@@ -34,7 +36,7 @@ from typing import Any
 
 import msgpack
 
-from exo_analysis.recording import iter_decoded, iter_raw, metadata_of, topics_of
+from exo_analysis.recording import metadata_of, topics_of
 from exo_runtime.numerics import METADATA_NAME as NUMERICS
 from exo_runtime.numerics import kernel_mismatch, numerics
 from exo_ul8 import ARMS, keys
@@ -45,6 +47,7 @@ from exo_ul8.model import ArmModel
 from services.estimator.core import Estimator
 from services.recorder.api import TrialWriter
 from services.reference.core.arm import ArmReference
+from services.replay.reader import indexed, iter_positioned, iter_records
 
 log = logging.getLogger(__name__)
 
@@ -113,7 +116,7 @@ def _schedule(in_path: str | Path, counts: dict[str, int]) -> dict[str, dict[int
     full decoder and is skipped if that refuses it)."""
     schedule: dict[str, dict[int, list]] = {a: {} for a in ARMS}
     kinds = {keys.torque(a): TorqueEstimate for a in ARMS} | {keys.reference(a): JointReference for a in ARMS}
-    for topic, data, _log, _pub in iter_raw(in_path, [t for t in kinds if t in counts]):
+    for topic, data, _log, _pub in iter_records(in_path, [t for t in kinds if t in counts]):
         cls = kinds[topic]
         ev = _light_event(cls, data)
         if ev is None:
@@ -134,10 +137,9 @@ def _schedule(in_path: str | Path, counts: dict[str, int]) -> dict[str, dict[int
 _WRITE_BATCH = 1024
 #: results per message from a worker process
 _RESULT_BATCH = 512
-#: (torque payload, torque t_ns, reference payload or None, reference t_ns) of one sample; None: the
-#: sample was refused by the decoder (skipped, as iter_decoded skips it)
-_Result = tuple[bytes, int, bytes | None, int] | None
-_END: Any = object()
+#: (log time ns, file position, arm, torque payload, torque t_ns, reference payload or None, reference t_ns)
+#: of one sample: the pipelines' results, in the order of (log time, position) (:mod:`services.replay.reader`)
+_Result = tuple[int, int, str, bytes, int, bytes | None, int]
 
 
 class _ArmMismatch(Exception):
@@ -162,27 +164,34 @@ def _step_one(a: ArmReplay, s: SensorSample) -> tuple[bytes, int, bytes | None, 
     return torque.encode(), torque.t_ns, ref.encode(), ref.t_ns
 
 
+def _arm_results(in_path: str | Path, arm: str, a: ArmReplay) -> Iterator[_Result]:
+    """The pipeline ``a`` of ``arm`` over its topic's samples in log-time order, each result with its log
+    time and file position (a payload the decoder refuses is skipped, as ``--jobs 1`` skips it);
+    _ArmMismatch for a sample whose ``arm`` is another arm."""
+    for _topic, data, log_time, _pub, pos in iter_positioned(in_path, [keys.sensors(arm)]):
+        try:
+            s = SensorSample.decode(data)
+        except DecodeError:
+            continue
+        if s.arm != arm:
+            raise _ArmMismatch(f"a sample on {keys.sensors(arm)} says arm {s.arm!r}")
+        yield (log_time, pos, arm, *_step_one(a, s))
+
+
 def _arm_worker(conn: Any, in_path: str, arm: str, make: Callable[[], ArmReplay]) -> None:
-    """A forked worker: the pipeline of ``arm`` over its topic's samples, results in batches on ``conn``;
-    ("error", exception) on failure, ("mismatch", detail) for a sample of another arm, ("done", None)."""
+    """A forked worker: :func:`_arm_results` of ``arm`` in batches on ``conn``; ("error", exception) on
+    failure, ("mismatch", detail) for a sample of another arm, ("done", None) at the end."""
     try:
-        a = make()
         batch: list[_Result] = []
-        for _topic, data, _log_time, _pub in iter_raw(in_path, [keys.sensors(arm)]):
-            try:
-                s = SensorSample.decode(data)
-            except DecodeError:
-                batch.append(None)
-            else:
-                if s.arm != arm:
-                    conn.send(("mismatch", f"a sample on {keys.sensors(arm)} says arm {s.arm!r}"))
-                    return
-                batch.append(_step_one(a, s))
+        for r in _arm_results(in_path, arm, make()):
+            batch.append(r)
             if len(batch) >= _RESULT_BATCH:
                 conn.send(("results", batch))
                 batch = []
         conn.send(("results", batch))
         conn.send(("done", None))
+    except _ArmMismatch as e:
+        conn.send(("mismatch", str(e)))
     except BaseException as e:  # everything goes back to the parent, which raises it
         try:
             conn.send(("error", e))
@@ -245,7 +254,7 @@ def replay(in_path: str | Path, config_path: str | Path | None, out_path: str | 
         sch = {k: tuple(v) for k, v in schedule[arm].items()} or None
         return ArmReplay(arm, dep.arm(arm), scheme, sch)
 
-    if _jobs(jobs, present) == 2:
+    if _jobs(jobs, present) == 2 and indexed(in_path):  # the merge needs the file positions of the index
         try:
             return _replay_parallel(in_path, out_path, present, make, n_sensors, progress, here)
         except _ArmMismatch as e:
@@ -279,6 +288,16 @@ class _Out:
         self.pending.clear()
 
 
+def _samples(in_path: str | Path, present: list[str]) -> Iterator[tuple[int, SensorSample, int]]:
+    """(index, sample, log time ns) of every decodable sample of the ``present`` arms' sensor topics in
+    log-time order (what ``iter_decoded`` gives: a payload the decoder refuses is skipped)."""
+    for i, (_topic, data, log_time, _pub) in enumerate(iter_records(in_path, [keys.sensors(a) for a in present])):
+        try:
+            yield i, SensorSample.decode(data), log_time
+        except DecodeError:
+            continue
+
+
 def _replay_serial(in_path: str | Path, out_path: str | Path, present: list[str], make: Callable[[str], ArmReplay],
                    n_sensors: int, progress: bool, numerics_here: dict[str, str]) -> dict[str, int]:
     arms: dict[str, ArmReplay] = {}
@@ -287,7 +306,7 @@ def _replay_serial(in_path: str | Path, out_path: str | Path, present: list[str]
     try:
         with bar if bar is not None else contextlib.nullcontext():
             task = bar.add_task("replay", total=n_sensors) if bar is not None else None
-            for i, (_topic, s, log_time) in enumerate(iter_decoded(in_path, [keys.sensors(a) for a in present])):
+            for i, s, log_time in _samples(in_path, present):
                 a = arms.get(s.arm)
                 if a is None:
                     a = arms[s.arm] = make(s.arm)
@@ -305,8 +324,11 @@ def _replay_serial(in_path: str | Path, out_path: str | Path, present: list[str]
 def _replay_parallel(in_path: str | Path, out_path: str | Path, present: list[str],
                      make: Callable[[str], ArmReplay], n_sensors: int, progress: bool,
                      numerics_here: dict[str, str]) -> dict[str, int]:
+    """Each arm's pipeline in a forked worker; the results merge by (log time, file position), which is
+    the order ``--jobs 1`` reads the samples in, so the parent writes the same records in the same order
+    without reading the file again."""
     ctx = multiprocessing.get_context("fork")
-    procs, streams, conns = [], {}, []
+    procs, streams, conns = [], [], []
     for arm in present:
         recv, send = ctx.Pipe(duplex=False)
         p = ctx.Process(target=_arm_worker, args=(send, str(in_path), arm, lambda arm=arm: make(arm)),
@@ -315,25 +337,19 @@ def _replay_parallel(in_path: str | Path, out_path: str | Path, present: list[st
         send.close()
         procs.append(p)
         conns.append(recv)
-        streams[keys.sensors(arm)] = (arm, _results(recv, arm))
+        streams.append(_results(recv, arm))
     out = _Out(out_path, numerics_here)
     bar = _progress(n_sensors, progress)
     try:
         with bar if bar is not None else contextlib.nullcontext():
             task = bar.add_task("replay", total=n_sensors) if bar is not None else None
-            for i, (topic, _data, log_time, _pub) in enumerate(iter_raw(in_path, list(streams))):
-                arm, results = streams[topic]
-                r = next(results, _END)
-                if r is _END:
-                    raise ExoError(f"exo replay: the {arm} arm's worker returned fewer results than samples")
-                if r is not None:  # None: refused by the decoder and skipped, as iter_decoded skips it
-                    out.add(arm, log_time, *r)
+            add = out.add
+            # (log time, position) is unique in a file: the tuples never compare past their second item
+            for i, (log_time, _pos, arm, tq, tq_t, ref, ref_t) in enumerate(heapq.merge(*streams)):
+                add(arm, log_time, tq, tq_t, ref, ref_t)
                 if bar is not None and i % 2000 == 0:
                     bar.update(task, completed=i)
             out.finish()
-            for arm, results in streams.values():
-                if next(results, _END) is not _END:
-                    raise ExoError(f"exo replay: the {arm} arm's worker returned more results than samples")
             if bar is not None:
                 bar.update(task, completed=n_sensors)
     finally:

@@ -1,6 +1,6 @@
 """``exo replay --jobs 2`` (one forked process per arm) writes the same bytes as ``--jobs 1``, including
-samples the decoder refuses, and gives way to ``--jobs 1`` for a sample on the other arm's topic; the
-replay's imports stay lean (no report, matplotlib or rich at start-up)."""
+samples the decoder refuses and recordings whose chunks overlap in time, and gives way to ``--jobs 1`` for a
+sample on the other arm's topic; the replay's imports stay lean (no report, matplotlib or rich at start-up)."""
 
 from __future__ import annotations
 
@@ -9,6 +9,8 @@ import subprocess
 import sys
 
 import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
 
 from exo_analysis.recording import iter_raw
 from exo_ul8 import keys
@@ -77,3 +79,46 @@ def test_replay_start_up_imports_no_report_matplotlib_or_rich():
             "if m in sys.modules))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     assert r.stdout.strip() == "[]", r.stdout
+
+
+def _shuffled_chunks(src, dst, block: int = 40) -> None:
+    """``src``'s messages rewritten so that chunks overlap in time and none is sorted inside: blocks of
+    ``block`` messages (whole right/left pairs) swapped two by two, each in its own chunk, its pairs in
+    reverse order. The log-time order (ties in file order) is the same as ``src``'s."""
+    with open(src, "rb") as f:
+        items = list(make_reader(f).iter_messages())
+    blocks = [items[i:i + block] for i in range(0, len(items), block)]
+    order = []
+    for k in range(0, len(blocks), 2):
+        for b in reversed(blocks[k:k + 2]):
+            pairs = [b[i:i + 2] for i in range(0, len(b), 2)]
+            order.append([m for p in reversed(pairs) for m in p])
+    with open(dst, "wb") as g:
+        w = Writer(g)
+        w.start()
+        sids, cids = {}, {}
+        for chunk in order:
+            for schema, channel, message in chunk:
+                if schema is not None and schema.id not in sids:
+                    sids[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+                if channel.id not in cids:
+                    cids[channel.id] = w.register_channel(channel.topic, channel.message_encoding,
+                                                          sids.get(channel.schema_id, 0), dict(channel.metadata))
+                w.add_message(cids[channel.id], message.log_time, message.data, message.publish_time,
+                              message.sequence)
+            w.flush()  # one chunk per block
+        w.finish()
+
+
+def test_a_recording_with_overlapping_unsorted_chunks_replays_as_the_sorted_one(example, tmp_path):
+    src = tmp_path / "shuffled.mcap"
+    _shuffled_chunks(example, src)
+    with open(src, "rb") as f:
+        spans = [(c.chunk_start_offset, c.message_start_time) for c in make_reader(f).get_summary().chunk_indexes]
+    starts = [t for _off, t in sorted(spans)]
+    assert starts != sorted(starts)  # the chunks really are out of time order
+    assert list(iter_raw(src)) == list(iter_raw(example))
+    a, b, wa, wb = _both(src, tmp_path)
+    ref = tmp_path / "sorted.mcap"
+    assert replay(example, None, ref, scheme="A", progress=False, jobs=1) == wa
+    assert a == b == ref.read_bytes() and wa == wb
