@@ -11,7 +11,7 @@ reference's ``mode`` and ``scheme`` and the recorded torque's ``scheme`` at each
 first sample (q_ref starts at the first sample's q).
 
 Both arms' pipelines are independent, so with ``--jobs 2`` (the default where a recording holds both
-arms, ``fork`` exists and the machine has a core to spare: :func:`_jobs`) each arm runs in its own process,
+arms, ``fork`` exists and the machine has 2+ cores: :func:`_jobs`) each arm runs in its own process,
 forked after the imports and the schedule: a worker reads its arm's samples and returns the encoded
 torques and references with each sample's log time and file position; the parent merges them by (log time,
 position), the order ``--jobs 1`` reads the samples in (:mod:`services.replay.reader`), and writes the same
@@ -219,18 +219,16 @@ def _results(conn: Any, arm: str) -> Iterator[_Result]:
 
 
 def _jobs(jobs: int | None, arms_present: list[str]) -> int:
-    """2 (a process per arm) or 1. Automatic (``jobs`` None): 2 with both arms, ``fork``, 2+ cores and
-    about a core free (1-minute load average at most cores - 1): the parallel pass costs ~15 % more
-    CPU in all (the parent reads the file again, results cross a pipe), so on a machine already busy it
-    is slower in wall time too (measured at load 12 on 2 cores: 14.9 s vs 13.4 s)."""
+    """2 (a process per arm) or 1. Automatic (``jobs`` None): 2 with both arms, ``fork`` and 2+ cores,
+    whatever the load: the parallel pass costs ~5 % more CPU than the serial one (the results cross a
+    pipe; the parent no longer reads the file), and was faster or as fast in wall time at every load
+    measured (30,000 samples on 2 cores with 0, 2, 4 and 10 busy loops beside it: 1.2 vs 2.0 s,
+    2.3 vs 2.8-4.3 s, 3.4-6.5 vs 4.9-6.5 s, 11.5-12.9 vs 12.1-20.7 s). Before, with the file read
+    again in the parent (+15 % CPU), it needed a core free (measured at load 12: 14.9 s vs 13.4 s)."""
     if jobs is None:
         cores = os.cpu_count() or 1
-        try:
-            load = os.getloadavg()[0]
-        except OSError:
-            load = 0.0
         fork = "fork" in multiprocessing.get_all_start_methods()
-        jobs = 2 if fork and cores > 1 and load <= cores - 1 else 1
+        jobs = 2 if fork and cores > 1 else 1
     return 2 if jobs >= 2 and len(arms_present) == 2 else 1
 
 
@@ -372,7 +370,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
                    help="run one scheme for the whole file instead of the recorded schedule")
     p.add_argument("--jobs", type=int, choices=(1, 2), default=None,
                    help="1: both arms in this process; 2: one process per arm (the same output bytes); "
-                        "default 2 where the recording holds both arms and the machine has a core to spare")
+                        "default 2 where the recording holds both arms and the machine has 2+ cores")
 
 
 def run(args: argparse.Namespace) -> int:
