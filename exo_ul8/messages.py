@@ -625,30 +625,52 @@ def _compile_decoder(codec: BinaryV2, cls: type[M]) -> Callable[[dict[str, Any]]
 
 def _compile_encoder(codec: BinaryV2, cls: type[Message]) -> Callable[[Message], dict[str, Any]]:
     """A straight-line :meth:`BinaryV2._to_dict` of ``cls`` (generated once per class): the same dict,
-    key for key and byte for byte."""
+    key for key and byte for byte. A value already of the type it goes out as skips the conversion (a
+    float64 / bool ``ndarray``: its ``tobytes()``, which is what ``asarray(...).tobytes()`` gives it; an
+    ``int``/``str``/``float``/``bool`` for a kind whose :meth:`Kind.plain` is the default: itself, which
+    is what that ``plain`` returns for it); anything else takes the generic conversion."""
     fields_, _n = codec._plan(cls)
-    env: dict[str, Any] = {"_np": np, "_F64": _F64, "_bool": bool, "_b": b"".join}
+    env: dict[str, Any] = {"_np": np, "_F64": _F64, "_bool": bool, "_b": b"".join, "_nd": np.ndarray,
+                           "_BOOL": np.dtype(bool), "_S": frozenset((int, str, float, bool))}
+
+    def vec(v: str, dtype: str, dt: str) -> str:
+        return (f"({v}.tobytes() if {v}.__class__ is _nd and {v}.dtype is {dt} "
+                f"else _np.asarray({v}, dtype={dtype}).tobytes())")
+
+    def plain(i: int, v: str, kind: Kind) -> str:
+        if type(kind).plain is Kind.plain:
+            return f"({v} if {v}.__class__ in _S else _p{i}({v}))"
+        return f"_p{i}({v})"
+
     lines = ["def _enc(m):", "    d = {'v': 2}"]
     for i, (name, op, spec, _x) in enumerate(fields_):
         v = f"v{i}"
         lines.append(f"    {v} = m.{name}")
         if op == "vec":
-            lines.append(f"    d[{name!r}] = _np.asarray({v}, dtype=_F64).tobytes()")
+            lines.append(f"    d[{name!r}] = {vec(v, '_F64', '_F64')}")
         elif op == "svec":
-            lines.append(f"    d[{name!r}] = _b([" + ", ".join(f"_np.asarray({v}[{sn!r}], dtype=_F64).tobytes()"
-                                                         for sn in SENSORS) + "])")
+            parts = []
+            for j, sn in enumerate(SENSORS):
+                lines.append(f"    {v}_{j} = {v}[{sn!r}]")
+                parts.append(vec(f"{v}_{j}", "_F64", "_F64"))
+            lines.append(f"    d[{name!r}] = _b([" + ", ".join(parts) + "])")
         elif op == "bools":
-            lines.append(f"    d[{name!r}] = _np.asarray({v}, dtype=_bool).tobytes()")
+            lines.append(f"    d[{name!r}] = {vec(v, '_bool', '_BOOL')}")
         elif op == "slist":
             env[f"_p{i}"] = spec.kind.item.plain
-            lines.append(f"    d[{name!r}] = [" + ", ".join(f"_p{i}({v}[{sn!r}])" for sn in SENSORS) + "]")
+            items = []
+            for j, sn in enumerate(SENSORS):
+                lines.append(f"    {v}_{j} = {v}[{sn!r}]")
+                items.append(plain(i, f"{v}_{j}", spec.kind.item))
+            lines.append(f"    d[{name!r}] = [" + ", ".join(items) + "]")
         else:
             env[f"_p{i}"] = spec.kind.plain
             if spec.optional:
                 env[f"_d{i}"] = spec.kind.default()
-                lines.append(f"    if not (isinstance({v}, (int, str)) and {v} == _d{i}): d[{name!r}] = _p{i}({v})")
+                lines.append(f"    if not (isinstance({v}, (int, str)) and {v} == _d{i}): d[{name!r}] = "
+                             f"{plain(i, v, spec.kind)}")
             else:
-                lines.append(f"    d[{name!r}] = _p{i}({v})")
+                lines.append(f"    d[{name!r}] = {plain(i, v, spec.kind)}")
     lines.append("    return d")
     exec("\n".join(lines), env)  # noqa: S102 - code generated from the field declarations above, no input
     return env["_enc"]
