@@ -45,7 +45,6 @@ from exo_ul8.errors import DecodeError, ExoError, RecordingError
 from exo_ul8.messages import MODES, SCHEMES, EStop, JointReference, SensorSample, TorqueEstimate
 from exo_ul8.model import ArmModel
 from services.estimator.core import Estimator
-from services.recorder.api import TrialWriter
 from services.reference.core.arm import ArmReference
 from services.replay.reader import indexed, iter_positioned, iter_records
 
@@ -264,6 +263,9 @@ class _Out:
     """The output file and the per-key counts; records go out in batches, in the order they are added."""
 
     def __init__(self, out_path: str | Path, numerics_here: dict[str, str]):
+        # imported here: with --jobs 2 the parent imports the writer (mcap.writer, ~25 ms) while the workers run
+        from services.recorder.api import TrialWriter
+
         self.writer = TrialWriter(str(out_path))
         self.writer.add_metadata(NUMERICS, numerics_here)  # what this replay computed with
         self.written: Counter = Counter()
