@@ -12,12 +12,13 @@ first sample (q_ref starts at the first sample's q).
 
 Both arms' pipelines are independent, so with ``--jobs 2`` (the default where a recording holds both
 arms, ``fork`` exists and the machine has 2+ cores: :func:`_jobs`) each arm runs in its own process,
-forked after the imports and the schedule: a worker reads its arm's samples and returns the encoded
+forked after the imports: a worker reads its arm's schedule and samples and returns the encoded
 torques and references with each sample's log time and file position; the parent merges them by (log time,
 position), the order ``--jobs 1`` reads the samples in (:mod:`services.replay.reader`), and writes the same
 records in the same order (the output file is byte-identical; tested) without reading the file again. A
 sample whose ``arm`` field is not its topic's arm (which ``--jobs 1`` would feed to the other arm's
-pipeline), or a file without a chunk index, makes the parallel pass give way to a ``--jobs 1`` pass.
+pipeline), a recorded torque or reference on one arm's topic about the other arm, or a file without a
+chunk index makes the parallel pass give way to a ``--jobs 1`` pass.
 """
 
 from __future__ import annotations
@@ -109,12 +110,13 @@ def _light_event(msg_type: type, data: bytes) -> tuple[str, int, str, str | None
     return arm, seq, scheme, mode
 
 
-def _schedule(in_path: str | Path, counts: dict[str, int]) -> dict[str, dict[int, list]]:
-    """seq -> [torque scheme, reference scheme, reference mode] per arm, from the recorded torques and
-    references (a light read of the fields it needs; a payload that is not plainly valid goes through the
-    full decoder and is skipped if that refuses it)."""
+def _schedule(in_path: str | Path, counts: dict[str, int], arms: tuple[str, ...] = ARMS) -> dict[str, dict[int, list]]:
+    """seq -> [torque scheme, reference scheme, reference mode] per arm (every arm of ARMS, by the records'
+    own ``arm``), from the recorded torques and references on the topics of ``arms`` (a light read of the
+    fields it needs; a payload that is not plainly valid goes through the full decoder and is skipped if
+    that refuses it)."""
     schedule: dict[str, dict[int, list]] = {a: {} for a in ARMS}
-    kinds = {keys.torque(a): TorqueEstimate for a in ARMS} | {keys.reference(a): JointReference for a in ARMS}
+    kinds = {keys.torque(a): TorqueEstimate for a in arms} | {keys.reference(a): JointReference for a in arms}
     for topic, data, _log, _pub in iter_records(in_path, [t for t in kinds if t in counts]):
         cls = kinds[topic]
         ev = _light_event(cls, data)
@@ -240,23 +242,37 @@ def replay(in_path: str | Path, config_path: str | Path | None, out_path: str | 
     n_sensors = sum(counts.get(keys.sensors(a), 0) for a in ARMS)
     if n_sensors == 0:
         raise RecordingError(f"{str(in_path)!r} holds no sensor samples (no exo/right/sensors or exo/left/sensors)")
-    schedule: dict[str, dict[int, list]] = {a: {} for a in ARMS} if scheme is not None else _schedule(in_path, counts)
     present = [a for a in ARMS if keys.sensors(a) in counts]
     here = numerics()
     why = kernel_mismatch(metadata_of(in_path, NUMERICS) or {}, here)
     if why:
         log.warning("replay: %s", why)
 
-    def make(arm: str) -> ArmReplay:
-        sch = {k: tuple(v) for k, v in schedule[arm].items()} or None
-        return ArmReplay(arm, dep.arm(arm), scheme, sch)
+    def make_alone(arm: str) -> ArmReplay:
+        """In a worker: the pipeline of ``arm`` on the schedule of its own topics' records (read there,
+        both arms at once); _ArmMismatch if one of them is about the other arm."""
+        sch = {a: {} for a in ARMS} if scheme is not None else _schedule(in_path, counts, (arm,))
+        other = next((a for a in ARMS if a != arm and sch[a]), None)
+        if other is not None:
+            raise _ArmMismatch(f"a recorded torque or reference on {arm}'s topics says arm {other!r}")
+        return ArmReplay(arm, dep.arm(arm), scheme, _arm_schedule(sch[arm]))
 
     if _jobs(jobs, present) == 2 and indexed(in_path):  # the merge needs the file positions of the index
         try:
-            return _replay_parallel(in_path, out_path, present, make, n_sensors, progress, here)
+            return _replay_parallel(in_path, out_path, present, make_alone, n_sensors, progress, here)
         except _ArmMismatch as e:
             log.warning("replay: %s: running both arms in one process", e)
+    schedule = {a: {} for a in ARMS} if scheme is not None else _schedule(in_path, counts)
+
+    def make(arm: str) -> ArmReplay:
+        return ArmReplay(arm, dep.arm(arm), scheme, _arm_schedule(schedule[arm]))
+
     return _replay_serial(in_path, out_path, present, make, n_sensors, progress, here)
+
+
+def _arm_schedule(seq_events: dict[int, list]) -> dict[int, tuple] | None:
+    """An arm's schedule as ArmReplay takes it (None: nothing recorded, armed at the first sample)."""
+    return {k: tuple(v) for k, v in seq_events.items()} or None
 
 
 class _Out:

@@ -12,9 +12,9 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from exo_analysis.recording import iter_raw
+from exo_analysis.recording import iter_decoded, iter_raw
 from exo_ul8 import keys
-from exo_ul8.messages import SensorSample
+from exo_ul8.messages import JointReference, SensorSample, TorqueEstimate
 from services.recorder.writer import TrialWriter
 from services.replay.example import make_example_recording
 from services.replay.main import replay
@@ -122,3 +122,60 @@ def test_a_recording_with_overlapping_unsorted_chunks_replays_as_the_sorted_one(
     ref = tmp_path / "sorted.mcap"
     assert replay(example, None, ref, scheme="A", progress=False, jobs=1) == wa
     assert a == b == ref.read_bytes() and wa == wb
+
+
+@pytest.fixture(scope="module")
+def recorded(example, tmp_path_factory):
+    """The example with torques and references as a live run records them: a replay's (scheme B), a
+    stretch of references in hold, then scheme A for torques and references."""
+    d = tmp_path_factory.mktemp("recorded")
+    outputs = d / "outputs.mcap"
+    replay(example, None, outputs, scheme="B", progress=False, jobs=1)
+    first = min(SensorSample.decode(data).seq for _t, data, _l, _p in iter_raw(example, [keys.sensors("right")]))
+
+    def edited(topic, data):
+        cls = TorqueEstimate if "/torque" in topic else JointReference
+        m = cls.decode(data)
+        if cls is JointReference and first + 15 <= m.seq < first + 25:
+            m.mode = "hold"
+        if m.seq >= first + 35:
+            m.scheme = "A"
+        return m.encode()
+
+    p = d / "recorded.mcap"
+    records = sorted([(lt, 0, i, t, data, pub) for i, (t, data, lt, pub) in enumerate(iter_raw(example))]
+                     + [(lt, 1, i, t, edited(t, data), pub) for i, (t, data, lt, pub) in enumerate(iter_raw(outputs))])
+    with TrialWriter(p, transforms=False) as w:
+        for lt, _src, _i, topic, data, pub in records:
+            w.write_sample(topic, data, lt, pub)
+    return p, first
+
+
+def test_the_recorded_schedule_is_read_in_the_workers_and_gives_the_serial_bytes(recorded, tmp_path, caplog):
+    src, first = recorded
+    with caplog.at_level(logging.WARNING, logger="services.replay.main"):
+        a, b, wa, wb = _both(src, tmp_path, scheme=None)
+    assert "one process" not in caplog.text  # the parallel pass ran
+    assert a == b and wa == wb
+    refs = {m.seq: m for _t, m, _l in iter_decoded(tmp_path / "parallel.mcap", [keys.reference("left")])}
+    assert refs[first + 20].mode == "hold" and refs[first + 10].mode == "admittance"
+    assert refs[first + 10].scheme == "B" and refs[first + 40].scheme == "A"
+
+
+def test_a_recorded_torque_about_the_other_arm_falls_back_to_serial(recorded, tmp_path, caplog):
+    src, first = recorded
+    odd = tmp_path / "odd.mcap"
+
+    def edit(i, topic, data):
+        if topic == keys.torque("right"):
+            m = TorqueEstimate.decode(data)
+            if m.seq == first + 30:
+                m.arm = "left"
+                return [m.encode()]
+        return [data]
+
+    _rewrite(src, odd, edit)
+    with caplog.at_level(logging.WARNING, logger="services.replay.main"):
+        a, b, wa, wb = _both(odd, tmp_path, scheme=None)
+    assert a == b and wa == wb
+    assert "says arm 'left': running both arms in one process" in caplog.text
