@@ -2,7 +2,7 @@
 included, as users run it (a fresh process), against reading and decoding the same file alone and
 against the bare interpreter start-up, measured in the same run.
 
-    python bench/replay.py [--samples 30000] [--repeat 3] [--file EXISTING.mcap] [--baseline-tree DIR]
+    python bench/replay.py [--samples 30000] [--repeat 3] [--file EXISTING.mcap] [--baseline-tree DIR] [--recorded]
 
 Cases, interleaved in every repeat: the bare interpreter, read + decode alone, ``exo replay`` as users
 run it (``--jobs`` default: one process per arm when a core is spare), ``--jobs 1`` (both arms in one
@@ -10,7 +10,9 @@ process), ``--jobs 2`` (a process per arm) and, with ``--baseline-tree DIR`` (an
 its own ``.venv``, e.g. main), that tree's ``exo replay`` of the same file; the outputs of every case
 are compared byte for byte. Wall time and CPU time (user + system of the child and its workers) are
 both reported: on a shared machine the CPU time is the steadier figure. Goal: >= 20,000 samples/s
-for 30,000 samples, start-up included.
+for 30,000 samples, start-up included. The generated example holds sensor samples only; with
+``--recorded`` it also holds the torques and references a live run records (a replay's own, merged in
+log-time order), so that replay reads a recorded schedule as it does for a live recording.
 """
 
 from __future__ import annotations
@@ -43,6 +45,21 @@ def timed(argv: list[str], cwd: Path = ROOT) -> tuple[float, float]:
     return wall, (after.children_user - before.children_user) + (after.children_system - before.children_system)
 
 
+def add_recorded_outputs(src: Path, dst: Path, work: Path) -> None:
+    """``dst``: the records of ``src`` and those of a replay of it (torques, references) in log-time order,
+    as a live recording holds them."""
+    from exo_analysis.recording import iter_raw
+    from services.recorder.api import TrialWriter
+    from services.replay.main import replay
+
+    outputs = work / "outputs.mcap"
+    replay(src, None, outputs, progress=False, jobs=1)
+    records = sorted([(lt, 0, i, t, data, pub) for i, (t, data, lt, pub) in enumerate(iter_raw(src))]
+                     + [(lt, 1, i, t, data, pub) for i, (t, data, lt, pub) in enumerate(iter_raw(outputs))])
+    with TrialWriter(dst) as w:
+        w.write_records([(t, data, lt, pub) for lt, _src, _i, t, data, pub in records])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--samples", type=int, default=30_000, help="sensor samples in the example (both arms)")
@@ -50,6 +67,8 @@ def main() -> None:
     ap.add_argument("--file", default=None, help="replay this recording instead of a generated example")
     ap.add_argument("--baseline-tree", default=None, metavar="DIR",
                     help="also time DIR/.venv/bin/python -m exo_runtime.cli replay (run in DIR), same file, same run")
+    ap.add_argument("--recorded", action="store_true",
+                    help="the example also holds recorded torques and references (a live recording's schedule)")
     ap.add_argument("--out", default=str(RESULTS / "replay.json"))
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
@@ -61,6 +80,11 @@ def main() -> None:
             src = Path(d) / "example.mcap"
             print(f"writing an example of {args.samples} samples (simulated physics, takes a while) ...", flush=True)
             make_example_recording(src, args.samples / 2 / 100.0)
+        if args.recorded:
+            print("adding the torques and references of a replay of it, as a live recording holds them ...", flush=True)
+            live = Path(d) / "recorded.mcap"
+            add_recorded_outputs(src, live, Path(d))
+            src = live
         n = int(subprocess.run([sys.executable, "-c", READ_ONLY, str(src)], check=True, capture_output=True,
                                text=True, cwd=ROOT).stdout)
         outs = {"exo replay (recorded schedule)": Path(d) / "out.mcap",
@@ -105,7 +129,7 @@ def main() -> None:
                 ["case", "samples", "wall_s", "cpu_s", "samples_per_s", "samples_per_cpu_s",
                  "wall_ratio_to_exo_replay", "output_identical"])
     save_to("replay", {"rows": rows, "runs": runs, "goal_samples_per_s": 20_000,
-                       "baseline_tree": args.baseline_tree}, args.out)
+                       "baseline_tree": args.baseline_tree, "recorded": args.recorded}, args.out)
 
 
 if __name__ == "__main__":
