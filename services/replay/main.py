@@ -11,18 +11,21 @@ reference's ``mode`` and ``scheme`` and the recorded torque's ``scheme`` at each
 first sample (q_ref starts at the first sample's q).
 
 Both arms' pipelines are independent, so with ``--jobs 2`` (the default where a recording holds both
-arms, ``fork`` exists and the machine has a core to spare: :func:`_jobs`) each arm runs in its own process,
-forked after the imports and the schedule: a worker reads its arm's samples and returns the encoded
-torques and references; the parent walks the recording in its log-time order and writes the same
-records in the same order as ``--jobs 1`` (the output file is byte-identical; tested). A sample whose
-``arm`` field is not its topic's arm (which ``--jobs 1`` would feed to the other arm's pipeline) makes
-the parallel pass give way to a ``--jobs 1`` pass.
+arms, ``fork`` exists and the machine has 2+ cores: :func:`_jobs`) each arm runs in its own process,
+forked after the imports: a worker reads its arm's schedule and samples and returns the encoded
+torques and references with each sample's log time and file position; the parent merges them by (log time,
+position), the order ``--jobs 1`` reads the samples in (:mod:`services.replay.reader`), and writes the same
+records in the same order (the output file is byte-identical; tested) without reading the file again. A
+sample whose ``arm`` field is not its topic's arm (which ``--jobs 1`` would feed to the other arm's
+pipeline), a recorded torque or reference on one arm's topic about the other arm, or a file without a
+chunk index makes the parallel pass give way to a ``--jobs 1`` pass.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import heapq
 import logging
 import multiprocessing
 import os
@@ -34,7 +37,7 @@ from typing import Any
 
 import msgpack
 
-from exo_analysis.recording import iter_decoded, iter_raw, metadata_of, topics_of
+from exo_analysis.recording import metadata_of, topics_of
 from exo_runtime.numerics import METADATA_NAME as NUMERICS
 from exo_runtime.numerics import kernel_mismatch, numerics
 from exo_ul8 import ARMS, keys
@@ -43,8 +46,8 @@ from exo_ul8.errors import DecodeError, ExoError, RecordingError
 from exo_ul8.messages import MODES, SCHEMES, EStop, JointReference, SensorSample, TorqueEstimate
 from exo_ul8.model import ArmModel
 from services.estimator.core import Estimator
-from services.recorder.api import TrialWriter
 from services.reference.core.arm import ArmReference
+from services.replay.reader import indexed, iter_positioned, iter_records
 
 log = logging.getLogger(__name__)
 
@@ -107,13 +110,14 @@ def _light_event(msg_type: type, data: bytes) -> tuple[str, int, str, str | None
     return arm, seq, scheme, mode
 
 
-def _schedule(in_path: str | Path, counts: dict[str, int]) -> dict[str, dict[int, list]]:
-    """seq -> [torque scheme, reference scheme, reference mode] per arm, from the recorded torques and
-    references (a light read of the fields it needs; a payload that is not plainly valid goes through the
-    full decoder and is skipped if that refuses it)."""
+def _schedule(in_path: str | Path, counts: dict[str, int], arms: tuple[str, ...] = ARMS) -> dict[str, dict[int, list]]:
+    """seq -> [torque scheme, reference scheme, reference mode] per arm (every arm of ARMS, by the records'
+    own ``arm``), from the recorded torques and references on the topics of ``arms`` (a light read of the
+    fields it needs; a payload that is not plainly valid goes through the full decoder and is skipped if
+    that refuses it)."""
     schedule: dict[str, dict[int, list]] = {a: {} for a in ARMS}
-    kinds = {keys.torque(a): TorqueEstimate for a in ARMS} | {keys.reference(a): JointReference for a in ARMS}
-    for topic, data, _log, _pub in iter_raw(in_path, [t for t in kinds if t in counts]):
+    kinds = {keys.torque(a): TorqueEstimate for a in arms} | {keys.reference(a): JointReference for a in arms}
+    for topic, data, _log, _pub in iter_records(in_path, [t for t in kinds if t in counts]):
         cls = kinds[topic]
         ev = _light_event(cls, data)
         if ev is None:
@@ -134,10 +138,9 @@ def _schedule(in_path: str | Path, counts: dict[str, int]) -> dict[str, dict[int
 _WRITE_BATCH = 1024
 #: results per message from a worker process
 _RESULT_BATCH = 512
-#: (torque payload, torque t_ns, reference payload or None, reference t_ns) of one sample; None: the
-#: sample was refused by the decoder (skipped, as iter_decoded skips it)
-_Result = tuple[bytes, int, bytes | None, int] | None
-_END: Any = object()
+#: (log time ns, file position, arm, torque payload, torque t_ns, reference payload or None, reference t_ns)
+#: of one sample: the pipelines' results, in the order of (log time, position) (:mod:`services.replay.reader`)
+_Result = tuple[int, int, str, bytes, int, bytes | None, int]
 
 
 class _ArmMismatch(Exception):
@@ -162,27 +165,34 @@ def _step_one(a: ArmReplay, s: SensorSample) -> tuple[bytes, int, bytes | None, 
     return torque.encode(), torque.t_ns, ref.encode(), ref.t_ns
 
 
+def _arm_results(in_path: str | Path, arm: str, a: ArmReplay) -> Iterator[_Result]:
+    """The pipeline ``a`` of ``arm`` over its topic's samples in log-time order, each result with its log
+    time and file position (a payload the decoder refuses is skipped, as ``--jobs 1`` skips it);
+    _ArmMismatch for a sample whose ``arm`` is another arm."""
+    for _topic, data, log_time, _pub, pos in iter_positioned(in_path, [keys.sensors(arm)]):
+        try:
+            s = SensorSample.decode(data)
+        except DecodeError:
+            continue
+        if s.arm != arm:
+            raise _ArmMismatch(f"a sample on {keys.sensors(arm)} says arm {s.arm!r}")
+        yield (log_time, pos, arm, *_step_one(a, s))
+
+
 def _arm_worker(conn: Any, in_path: str, arm: str, make: Callable[[], ArmReplay]) -> None:
-    """A forked worker: the pipeline of ``arm`` over its topic's samples, results in batches on ``conn``;
-    ("error", exception) on failure, ("mismatch", detail) for a sample of another arm, ("done", None)."""
+    """A forked worker: :func:`_arm_results` of ``arm`` in batches on ``conn``; ("error", exception) on
+    failure, ("mismatch", detail) for a sample of another arm, ("done", None) at the end."""
     try:
-        a = make()
         batch: list[_Result] = []
-        for _topic, data, _log_time, _pub in iter_raw(in_path, [keys.sensors(arm)]):
-            try:
-                s = SensorSample.decode(data)
-            except DecodeError:
-                batch.append(None)
-            else:
-                if s.arm != arm:
-                    conn.send(("mismatch", f"a sample on {keys.sensors(arm)} says arm {s.arm!r}"))
-                    return
-                batch.append(_step_one(a, s))
+        for r in _arm_results(in_path, arm, make()):
+            batch.append(r)
             if len(batch) >= _RESULT_BATCH:
                 conn.send(("results", batch))
                 batch = []
         conn.send(("results", batch))
         conn.send(("done", None))
+    except _ArmMismatch as e:
+        conn.send(("mismatch", str(e)))
     except BaseException as e:  # everything goes back to the parent, which raises it
         try:
             conn.send(("error", e))
@@ -210,18 +220,16 @@ def _results(conn: Any, arm: str) -> Iterator[_Result]:
 
 
 def _jobs(jobs: int | None, arms_present: list[str]) -> int:
-    """2 (a process per arm) or 1. Automatic (``jobs`` None): 2 with both arms, ``fork``, 2+ cores and
-    about a core free (1-minute load average at most cores - 1): the parallel pass costs ~15 % more
-    CPU in all (the parent reads the file again, results cross a pipe), so on a machine already busy it
-    is slower in wall time too (measured at load 12 on 2 cores: 14.9 s vs 13.4 s)."""
+    """2 (a process per arm) or 1. Automatic (``jobs`` None): 2 with both arms, ``fork`` and 2+ cores,
+    whatever the load: the parallel pass costs ~5 % more CPU than the serial one (the results cross a
+    pipe; the parent no longer reads the file), and was faster or as fast in wall time at every load
+    measured (30,000 samples on 2 cores with 0, 2, 4 and 10 busy loops beside it: 1.2 vs 2.0 s,
+    2.3 vs 2.8-4.3 s, 3.4-6.5 vs 4.9-6.5 s, 11.5-12.9 vs 12.1-20.7 s). Before, with the file read
+    again in the parent (+15 % CPU), it needed a core free (measured at load 12: 14.9 s vs 13.4 s)."""
     if jobs is None:
         cores = os.cpu_count() or 1
-        try:
-            load = os.getloadavg()[0]
-        except OSError:
-            load = 0.0
         fork = "fork" in multiprocessing.get_all_start_methods()
-        jobs = 2 if fork and cores > 1 and load <= cores - 1 else 1
+        jobs = 2 if fork and cores > 1 else 1
     return 2 if jobs >= 2 and len(arms_present) == 2 else 1
 
 
@@ -234,29 +242,46 @@ def replay(in_path: str | Path, config_path: str | Path | None, out_path: str | 
     n_sensors = sum(counts.get(keys.sensors(a), 0) for a in ARMS)
     if n_sensors == 0:
         raise RecordingError(f"{str(in_path)!r} holds no sensor samples (no exo/right/sensors or exo/left/sensors)")
-    schedule: dict[str, dict[int, list]] = {a: {} for a in ARMS} if scheme is not None else _schedule(in_path, counts)
     present = [a for a in ARMS if keys.sensors(a) in counts]
     here = numerics()
     why = kernel_mismatch(metadata_of(in_path, NUMERICS) or {}, here)
     if why:
         log.warning("replay: %s", why)
 
-    def make(arm: str) -> ArmReplay:
-        sch = {k: tuple(v) for k, v in schedule[arm].items()} or None
-        return ArmReplay(arm, dep.arm(arm), scheme, sch)
+    def make_alone(arm: str) -> ArmReplay:
+        """In a worker: the pipeline of ``arm`` on the schedule of its own topics' records (read there,
+        both arms at once); _ArmMismatch if one of them is about the other arm."""
+        sch = {a: {} for a in ARMS} if scheme is not None else _schedule(in_path, counts, (arm,))
+        other = next((a for a in ARMS if a != arm and sch[a]), None)
+        if other is not None:
+            raise _ArmMismatch(f"a recorded torque or reference on {arm}'s topics says arm {other!r}")
+        return ArmReplay(arm, dep.arm(arm), scheme, _arm_schedule(sch[arm]))
 
-    if _jobs(jobs, present) == 2:
+    if _jobs(jobs, present) == 2 and indexed(in_path):  # the merge needs the file positions of the index
         try:
-            return _replay_parallel(in_path, out_path, present, make, n_sensors, progress, here)
+            return _replay_parallel(in_path, out_path, present, make_alone, n_sensors, progress, here)
         except _ArmMismatch as e:
             log.warning("replay: %s: running both arms in one process", e)
+    schedule = {a: {} for a in ARMS} if scheme is not None else _schedule(in_path, counts)
+
+    def make(arm: str) -> ArmReplay:
+        return ArmReplay(arm, dep.arm(arm), scheme, _arm_schedule(schedule[arm]))
+
     return _replay_serial(in_path, out_path, present, make, n_sensors, progress, here)
+
+
+def _arm_schedule(seq_events: dict[int, list]) -> dict[int, tuple] | None:
+    """An arm's schedule as ArmReplay takes it (None: nothing recorded, armed at the first sample)."""
+    return {k: tuple(v) for k, v in seq_events.items()} or None
 
 
 class _Out:
     """The output file and the per-key counts; records go out in batches, in the order they are added."""
 
     def __init__(self, out_path: str | Path, numerics_here: dict[str, str]):
+        # imported here: with --jobs 2 the parent imports the writer (mcap.writer, ~25 ms) while the workers run
+        from services.recorder.api import TrialWriter
+
         self.writer = TrialWriter(str(out_path))
         self.writer.add_metadata(NUMERICS, numerics_here)  # what this replay computed with
         self.written: Counter = Counter()
@@ -279,6 +304,16 @@ class _Out:
         self.pending.clear()
 
 
+def _samples(in_path: str | Path, present: list[str]) -> Iterator[tuple[int, SensorSample, int]]:
+    """(index, sample, log time ns) of every decodable sample of the ``present`` arms' sensor topics in
+    log-time order (what ``iter_decoded`` gives: a payload the decoder refuses is skipped)."""
+    for i, (_topic, data, log_time, _pub) in enumerate(iter_records(in_path, [keys.sensors(a) for a in present])):
+        try:
+            yield i, SensorSample.decode(data), log_time
+        except DecodeError:
+            continue
+
+
 def _replay_serial(in_path: str | Path, out_path: str | Path, present: list[str], make: Callable[[str], ArmReplay],
                    n_sensors: int, progress: bool, numerics_here: dict[str, str]) -> dict[str, int]:
     arms: dict[str, ArmReplay] = {}
@@ -287,7 +322,7 @@ def _replay_serial(in_path: str | Path, out_path: str | Path, present: list[str]
     try:
         with bar if bar is not None else contextlib.nullcontext():
             task = bar.add_task("replay", total=n_sensors) if bar is not None else None
-            for i, (_topic, s, log_time) in enumerate(iter_decoded(in_path, [keys.sensors(a) for a in present])):
+            for i, s, log_time in _samples(in_path, present):
                 a = arms.get(s.arm)
                 if a is None:
                     a = arms[s.arm] = make(s.arm)
@@ -305,8 +340,11 @@ def _replay_serial(in_path: str | Path, out_path: str | Path, present: list[str]
 def _replay_parallel(in_path: str | Path, out_path: str | Path, present: list[str],
                      make: Callable[[str], ArmReplay], n_sensors: int, progress: bool,
                      numerics_here: dict[str, str]) -> dict[str, int]:
+    """Each arm's pipeline in a forked worker; the results merge by (log time, file position), which is
+    the order ``--jobs 1`` reads the samples in, so the parent writes the same records in the same order
+    without reading the file again."""
     ctx = multiprocessing.get_context("fork")
-    procs, streams, conns = [], {}, []
+    procs, streams, conns = [], [], []
     for arm in present:
         recv, send = ctx.Pipe(duplex=False)
         p = ctx.Process(target=_arm_worker, args=(send, str(in_path), arm, lambda arm=arm: make(arm)),
@@ -315,25 +353,19 @@ def _replay_parallel(in_path: str | Path, out_path: str | Path, present: list[st
         send.close()
         procs.append(p)
         conns.append(recv)
-        streams[keys.sensors(arm)] = (arm, _results(recv, arm))
+        streams.append(_results(recv, arm))
     out = _Out(out_path, numerics_here)
     bar = _progress(n_sensors, progress)
     try:
         with bar if bar is not None else contextlib.nullcontext():
             task = bar.add_task("replay", total=n_sensors) if bar is not None else None
-            for i, (topic, _data, log_time, _pub) in enumerate(iter_raw(in_path, list(streams))):
-                arm, results = streams[topic]
-                r = next(results, _END)
-                if r is _END:
-                    raise ExoError(f"exo replay: the {arm} arm's worker returned fewer results than samples")
-                if r is not None:  # None: refused by the decoder and skipped, as iter_decoded skips it
-                    out.add(arm, log_time, *r)
+            add = out.add
+            # (log time, position) is unique in a file: the tuples never compare past their second item
+            for i, (log_time, _pos, arm, tq, tq_t, ref, ref_t) in enumerate(heapq.merge(*streams)):
+                add(arm, log_time, tq, tq_t, ref, ref_t)
                 if bar is not None and i % 2000 == 0:
                     bar.update(task, completed=i)
             out.finish()
-            for arm, results in streams.values():
-                if next(results, _END) is not _END:
-                    raise ExoError(f"exo replay: the {arm} arm's worker returned more results than samples")
             if bar is not None:
                 bar.update(task, completed=n_sensors)
     finally:
@@ -356,7 +388,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
                    help="run one scheme for the whole file instead of the recorded schedule")
     p.add_argument("--jobs", type=int, choices=(1, 2), default=None,
                    help="1: both arms in this process; 2: one process per arm (the same output bytes); "
-                        "default 2 where the recording holds both arms and the machine has a core to spare")
+                        "default 2 where the recording holds both arms and the machine has 2+ cores")
 
 
 def run(args: argparse.Namespace) -> int:
