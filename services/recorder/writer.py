@@ -27,10 +27,12 @@ import struct
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
+from itertools import chain
 from pathlib import Path
 from typing import IO, Any, Protocol
 
 import msgpack
+from mcap.opcode import Opcode
 from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
@@ -88,8 +90,24 @@ def _check_time(name: str, v: Any) -> int:
 
 
 _MESSAGE_HEADER = struct.Struct("<BQHIQQ")  # MCAP Message record: opcode, length, channel, sequence, log, publish
+_INDEX_HEAD = struct.Struct("<HI")  # MCAP MessageIndex record after its header: channel, length of the pairs
 _MESSAGE_OPCODE = 0x05
 _MESSAGE_FIXED_B = 2 + 4 + 8 + 8  # the record's fields before the data
+
+
+class _LeanMessageIndex(MessageIndex):
+    """A chunk's MessageIndex record written with one ``struct.pack`` of all its (log time, offset)
+    pairs instead of two ``write8`` calls per message: the same bytes. The writer writes the indexes
+    of a chunk when it closes the chunk, holding the GIL: at 1 kHz dual-arm (~1,700 messages per 512 kB
+    chunk, ~8 chunks a second) mcap's loop held it ~0.8 ms per chunk, long enough to make a control
+    cycle hosted in the same process miss its deadline."""
+
+    def write(self, stream: Any) -> None:
+        stream.start_record(Opcode.MESSAGE_INDEX)
+        n = len(self.records)
+        stream.write(_INDEX_HEAD.pack(self.channel_id, n * 16))
+        stream.write(struct.pack(f"<{2 * n}Q", *chain.from_iterable(self.records)))
+        stream.finish_record()
 
 
 class _LeanMessages:
@@ -135,7 +153,7 @@ class _LeanMessages:
         rb = cb.record_writer
         index = cb.message_indices.get(channel_id)
         if not index:
-            index = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+            index = cb.message_indices[channel_id] = _LeanMessageIndex(channel_id=channel_id, records=[])
         index.records.append((log_time, rb.count))
         cb.num_messages += 1
         rb.write(_MESSAGE_HEADER.pack(_MESSAGE_OPCODE, _MESSAGE_FIXED_B + len(data), channel_id, sequence, log_time,
