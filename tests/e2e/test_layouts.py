@@ -43,18 +43,23 @@ def _run(tmp_path, layout: str, attempt: int = 0) -> tuple[dict, dict, list[str]
             s.close()
 
 
+def _armed_at_and_stayed(modes: list[str], arm_at: int) -> bool:
+    """The reference held until cycle ``arm_at`` and was in admittance from then on."""
+    return all(m == "hold" for m in modes[:arm_at]) and all(m == "admittance" for m in modes[arm_at:])
+
+
 def test_every_layout_gives_bit_identical_torques_and_references(tmp_path):
     assert LAYOUTS == ("separate", "composed", "composed-per-arm", *IO_LAYOUTS)  # IO layouts: test_io_layout.py
-    # The re-arm (an EStop on its own key) races the samples through the router: under load it has been
-    # seen to land a few cycles late, in any layout (the base's included). What is compared is the
-    # computation, so every layout runs until it armed on the driver's cycle ARM_AT (bounded); any other
-    # difference fails.
-    designed = {a: ARM_AT for a in ARMS}
+    # Two timing events are not the computation: the re-arm (an EStop on its own key) races the samples
+    # through the router, and under load it has been seen to land a few cycles late, in any layout (the
+    # base's included); and a process stalled past the reference's input timeout latches hold, as it
+    # must (seen once in CI under load: a layout's modes went to hold mid-run). So every layout runs
+    # until it armed on the driver's cycle ARM_AT and stayed armed (bounded); any other difference fails.
     runs = {}
     for layout in ("separate", "composed", "composed-per-arm"):  # the layouts whose sensor_io the test can play
         for attempt in range(4):
             runs[layout] = _run(tmp_path, layout, attempt)
-            if {a: m.index("admittance") if "admittance" in m else -1 for a, m in runs[layout][1].items()} == designed:
+            if all(_armed_at_and_stayed(m, ARM_AT) for m in runs[layout][1].values()):
                 break
     assert runs["separate"][2] == ["estimator", "reference"]
     assert runs["composed"][2] == ["control"]
