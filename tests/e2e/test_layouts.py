@@ -48,6 +48,16 @@ def _armed_at_and_stayed(modes: list[str], arm_at: int) -> bool:
     return all(m == "hold" for m in modes[:arm_at]) and all(m == "admittance" for m in modes[arm_at:])
 
 
+def _first_difference(a: dict[str, list[str]], b: dict[str, list[str]]) -> dict[str, str]:
+    """Per arm: the first cycle whose modes differ and the modes around it (for a failure message)."""
+    out = {}
+    for arm in a:
+        k = next((i for i, (x, y) in enumerate(zip(a[arm], b[arm], strict=False)) if x != y), None)
+        if k is not None:
+            out[arm] = f"cycle {k}: {a[arm][max(0, k - 2):k + 3]} vs {b[arm][max(0, k - 2):k + 3]}"
+    return out
+
+
 def test_every_layout_gives_bit_identical_torques_and_references(tmp_path):
     assert LAYOUTS == ("separate", "composed", "composed-per-arm", *IO_LAYOUTS)  # IO layouts: test_io_layout.py
     # Two timing events are not the computation: the re-arm (an EStop on its own key) races the samples
@@ -55,10 +65,11 @@ def test_every_layout_gives_bit_identical_torques_and_references(tmp_path):
     # base's included); and a process stalled past the reference's input timeout latches hold, as it
     # must (seen once in CI under load: a layout's modes went to hold mid-run). So every layout runs
     # until it armed on the driver's cycle ARM_AT and stayed armed (bounded); any other difference fails.
-    runs = {}
+    runs, attempts = {}, {}
     for layout in ("separate", "composed", "composed-per-arm"):  # the layouts whose sensor_io the test can play
         for attempt in range(4):
             runs[layout] = _run(tmp_path, layout, attempt)
+            attempts[layout] = attempt + 1
             if all(_armed_at_and_stayed(m, ARM_AT) for m in runs[layout][1].values()):
                 break
     assert runs["separate"][2] == ["estimator", "reference"]
@@ -67,7 +78,7 @@ def test_every_layout_gives_bit_identical_torques_and_references(tmp_path):
     base, base_modes, _ = runs["separate"]
     for layout in ("composed", "composed-per-arm"):
         payloads, modes, _ = runs[layout]
-        assert modes == base_modes, layout
+        assert modes == base_modes, (layout, attempts, _first_difference(base_modes, modes))
         assert assert_bit_identical(base, payloads) == 2 * CYCLES * len(ARMS)
     for a in ARMS:
         assert base_modes[a].count("admittance") >= CYCLES - 40, a
