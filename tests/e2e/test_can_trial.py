@@ -150,7 +150,12 @@ def test_samples_came_over_can_in_lockstep_with_the_stack(can_trial):
     assert len(sensors) > 1000
     seqs = sorted(sensors)
     assert seqs == list(range(seqs[0], seqs[-1] + 1)), "gap in the sensor samples"
-    assert set(sensors) == set(torque) == set(refs)
+    # lockstep from the first cycle the stack answered: sensor_io starts once it has seen every service's
+    # liveliness, but a subscriber's route can reach its session a few samples later (seen once: sample 5
+    # reached the recorder and the estimator, not yet the reference, and the drives held for that cycle)
+    first = min(refs)
+    assert first - seqs[0] <= 10, f"the stack answered only from seq {first} (samples from {seqs[0]})"
+    assert {k for k in sensors if k >= first} == {k for k in torque if k >= first} == set(refs)
     # unpaced can backend: the sample clock is the SYNC clock, one period per cycle
     dt_ns = 10_000_000
     assert all(sensors[k].t_ns == (k - 1) * dt_ns for k in seqs)
