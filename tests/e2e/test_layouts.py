@@ -20,6 +20,9 @@ pytestmark = pytest.mark.slow
 CONFIG = "deploy/config/default.toml"
 ARMS = ["right", "left"]
 CYCLES = 500
+#: runs per layout until one armed on ARM_AT and stayed armed (bounded); 4 were all late twice in CI
+#: in the full suite (a slow phase of the machine outlasting them)
+ATTEMPTS = 8
 
 
 def _run(tmp_path, layout: str, attempt: int = 0) -> tuple[dict, dict, list[str]]:
@@ -67,7 +70,7 @@ def test_every_layout_gives_bit_identical_torques_and_references(tmp_path):
     # until it armed on the driver's cycle ARM_AT and stayed armed (bounded); any other difference fails.
     runs, attempts = {}, {}
     for layout in ("separate", "composed", "composed-per-arm"):  # the layouts whose sensor_io the test can play
-        for attempt in range(4):
+        for attempt in range(ATTEMPTS):
             runs[layout] = _run(tmp_path, layout, attempt)
             attempts[layout] = attempt + 1
             if all(_armed_at_and_stayed(m, ARM_AT) for m in runs[layout][1].values()):
