@@ -237,6 +237,23 @@ def arm_until(estop, arm: str, recs: dict[str, dict], loops: list[ArmLoop], movi
     return rearms
 
 
+def drive_loops(host: Host, node: ComponentHost, loops: list[ArmLoop], estop, arm: str, recs: dict[str, dict],
+                moving: Callable[[str, str | None], bool], done: Callable[[], bool], stop: threading.Event,
+                seconds: float) -> tuple[int, dict]:
+    """Start the ``loops``, arm them (:func:`arm_until`) until ``done()``, wait until they stop (at most
+    ``seconds`` + 120 s), then undeclare ``estop`` and close ``host``; returns (re-arms, sensor_io's
+    counters)."""
+    threads = start_loops(loops, stop)
+    rearms = arm_until(estop, arm, recs, loops, moving, done, stop)
+    for t in threads:
+        t.join(timeout=seconds + 120)
+    stop.set()
+    estop.undeclare()
+    counters = dict(node.counters)
+    host.close()
+    return rearms, counters
+
+
 def start_loops(loops: list[ArmLoop], stop: threading.Event) -> list[threading.Thread]:
     threads = [threading.Thread(target=lp.run, args=(stop,), name=f"sensor_io-{lp.arm}", daemon=True) for lp in loops]
     for t in threads:
@@ -289,16 +306,10 @@ def run_loop(stack: LocalStack, s: zenoh.Session, cfg_path: str, rate_hz: float,
     arms = [(arm, ARM_MODELS[arm_model], TimedLoop, recs[arm]) for arm in ARMS]
     host, node, loops = bench_sensor_io(stack.endpoint, cfg_path, dt, arms, hosted, out_mcap)
     estop = s.declare_publisher(keys.ESTOP)  # from another session: the components hosted here hear it
-    threads = start_loops(loops, stop)
     # arm both references during the warm-up (they start in hold); re-arm (counted) until the window
     # starts if a start-up hiccup made one hold; inside the window nothing is re-armed: a hold shows
-    rearms = arm_until(estop, "both", recs, loops, lambda _a, m: m == "admittance", lambda: "t0" in window, stop)
-    for t in threads:
-        t.join(timeout=seconds + 120)
-    stop.set()
-    estop.undeclare()
-    counters = dict(node.counters)
-    host.close()
+    rearms, counters = drive_loops(host, node, loops, estop, "both", recs, lambda _a, m: m == "admittance",
+                                   lambda: "t0" in window, stop, seconds)
     if "cpu1" not in window:
         raise RuntimeError(f"the loop did not reach the end of the window (seq {end_seq}); counters {counters}")
     wall = window["t1"] - window["t0"]
@@ -314,17 +325,24 @@ def run_loop(stack: LocalStack, s: zenoh.Session, cfg_path: str, rate_hz: float,
     return out
 
 
-def arm_stats(r: dict, warm: int, end_seq: int, dt: float) -> dict:
-    """One arm's latency stats (µs), missed / admittance / moved fractions over seqs [warm, end_seq)."""
-    n = end_seq - warm
-    lat, missed, adm = [], 0, 0
+def latencies(r: dict, warm: int, end_seq: int, dt: float, mode: str) -> tuple[list[int], int, int]:
+    """Over seqs [warm, end_seq) of one arm's record: (sample -> reference latencies ns, cycles missed,
+    i.e. no reference within one period ``dt`` s, cycles whose reference mode was ``mode``)."""
+    lat, missed, in_mode = [], 0, 0
     for seq in range(warm, end_seq):
         t_s, t_r = r["sent"].get(seq), r["arrived"].get(seq)
         if t_r is None or t_s is None or t_r - t_s > dt * 1e9:
             missed += 1
         if t_r is not None and t_s is not None:
             lat.append(t_r - t_s)
-        adm += r["mode"].get(seq) == "admittance"
+        in_mode += r["mode"].get(seq) == mode
+    return lat, missed, in_mode
+
+
+def arm_stats(r: dict, warm: int, end_seq: int, dt: float) -> dict:
+    """One arm's latency stats (µs), missed / admittance / moved fractions over seqs [warm, end_seq)."""
+    n = end_seq - warm
+    lat, missed, adm = latencies(r, warm, end_seq, dt, "admittance")
     moved = sum(bool(r["moved"].get(seq)) for seq in range(warm, end_seq))
     return dict(stats_us(lat), missed=missed, missed_fraction=missed / n, admittance_fraction=adm / n,
                 moved_fraction=moved / n)
@@ -360,14 +378,8 @@ def arm_worker(arm: str, endpoint: str, cfg_path: str, rate_hz: float, seconds: 
     estop = s.declare_publisher(keys.ESTOP)
     ready.set()
     go.wait(120)
-    threads = start_loops(loops, stop)
-    rearms = arm_until(estop, arm, {arm: rec}, loops, lambda _a, m: m == "admittance", started.is_set, stop)
-    for t in threads:
-        t.join(timeout=seconds + 120)
-    stop.set()
-    estop.undeclare()
-    counters = dict(node.counters)
-    host.close()
+    rearms, counters = drive_loops(host, node, loops, estop, arm, {arm: rec}, lambda _a, m: m == "admittance",
+                                   started.is_set, stop, seconds)
     s.close()
     conn.send({"arm": arm, "stats": arm_stats(rec, warm, end_seq, dt) if "1" in sim else None,
                "counters": counters, "rearms": rearms,

@@ -45,12 +45,12 @@ from bench.loop import (  # noqa: E402
     IN_PROCESS,
     FeedbackBackend,
     TimedLoop,
-    arm_until,
     bench_sensor_io,
     cpu_seconds,
+    drive_loops,
+    latencies,
     median_rows,
     new_rec,
-    start_loops,
 )
 from exo_runtime.discovery import wait_services  # noqa: E402
 from exo_runtime.launcher import LocalStack  # noqa: E402
@@ -130,30 +130,15 @@ def run_mirror(stack: LocalStack, s: zenoh.Session, cfg_path: str, rate_hz: floa
     arms = [(LEADER, LeaderBackend, TimedLoop, recs[LEADER]), (FOLLOWER, FollowerBackend, FollowerLoop, recs[FOLLOWER])]
     host, node, loops = bench_sensor_io(stack.endpoint, cfg_path, dt, arms, hosted, out_mcap)
     estop = s.declare_publisher(keys.ESTOP)  # from another session: the components hosted here hear it
-    threads = start_loops(loops, stop)
-    want = {LEADER: "admittance", FOLLOWER: "mirror"}
-    rearms = arm_until(estop, "both", recs, loops, lambda _a, m: m not in ("hold", None), lambda: "t0" in window, stop)
-    for t in threads:
-        t.join(timeout=seconds + 120)
-    stop.set()
-    estop.undeclare()
-    counters = dict(node.counters)
-    host.close()
+    rearms, counters = drive_loops(host, node, loops, estop, "both", recs, lambda _a, m: m not in ("hold", None),
+                                   lambda: "t0" in window, stop, seconds)
     if "cpu1" not in window:
         raise RuntimeError(f"the loop did not reach the end of the window (seq {end_seq}); counters {counters}")
     cpu = {k: window["cpu1"][k] - window["cpu0"][k] for k in procs}
     out = {"rate_hz": rate_hz, "seconds": seconds, "cycles": n, "cpu_s": cpu,
            "cpu_core_ms_per_cycle": sum(cpu.values()) / n * 1e3, "warmup_rearms": rearms,
            "unidentified": unidentified[0], "sensor_io_counters": counters, "mirror": stats_us(mirror_lat)}
-    r = recs[FOLLOWER]
-    lat, missed, in_mode = [], 0, 0
-    for seq in range(warm, end_seq):
-        t_s, t_r = r["sent"].get(seq), r["arrived"].get(seq)
-        if t_r is None or t_s is None or t_r - t_s > dt * 1e9:
-            missed += 1
-        if t_r is not None and t_s is not None:
-            lat.append(t_r - t_s)
-        in_mode += r["mode"].get(seq) == want[FOLLOWER]
+    lat, missed, in_mode = latencies(recs[FOLLOWER], warm, end_seq, dt, "mirror")
     out["follower_loop"] = stats_us(lat)
     out["missed_fraction"] = missed / n
     out["mirror_fraction"] = in_mode / n

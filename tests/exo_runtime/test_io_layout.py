@@ -37,6 +37,16 @@ def _until(pred, timeout_s: float = WAIT_S) -> bool:
     return bool(pred())
 
 
+def _start_chain(host: Host, dep, args: argparse.Namespace) -> ArmLoop:
+    """sensor_io, the estimator and the reference of ARM hosted in ``host``, started; sensor_io's loop."""
+    io = host.add(SensorIOComponent, dep, [ARM], args)
+    host.add(EstimatorComponent, dep, [ARM], args)
+    host.add(ReferenceComponent, dep, [ARM], args)
+    host.ready()
+    host.start()
+    return io.loops[ARM]  # type: ignore[attr-defined]
+
+
 def test_sensor_io_hosted_with_estimator_and_reference_closes_the_loop_in_its_cycle(session_factory):
     dep = load_config("deploy/config/default.toml")
     host = Host(session_factory())
@@ -56,12 +66,7 @@ def test_sensor_io_hosted_with_estimator_and_reference_closes_the_loop_in_its_cy
             observer.declare_subscriber(keys.reference(ARM), lambda s: on("reference", s))]
     estop = observer.declare_publisher(keys.ESTOP)
     try:
-        io = host.add(SensorIOComponent, dep, [ARM], args)
-        host.add(EstimatorComponent, dep, [ARM], args)
-        host.add(ReferenceComponent, dep, [ARM], args)
-        host.ready()
-        host.start()
-        loop: ArmLoop = io.loops[ARM]  # type: ignore[attr-defined]
+        loop = _start_chain(host, dep, args)
 
         def admitting() -> list[int]:
             with lock:
@@ -219,12 +224,7 @@ def test_hosted_chain_never_moves_before_an_arm_and_an_estop_holds_until_the_nex
             return [k for k, m in modes.items() if k > seq and m == "admittance"]
 
     try:
-        io = host.add(SensorIOComponent, dep, [ARM], args)
-        host.add(EstimatorComponent, dep, [ARM], args)
-        host.add(ReferenceComponent, dep, [ARM], args)
-        host.ready()
-        host.start()
-        loop: ArmLoop = io.loops[ARM]  # type: ignore[attr-defined]
+        loop = _start_chain(host, dep, args)
         ch = host.components["sensor_io"]
         # 1. not armed: 300 cycles, every one in hold, the observer routed (it sees references)
         assert _until(lambda: ch.counters["published"] >= 300 and len(modes) > 0)
