@@ -18,7 +18,8 @@ exo, truth), ``mode`` (N,) str, ``segment`` (N,) int; per movement segment: ``se
 ``touch_time_s`` (first time within ``touch_m`` after the cue, NaN if never); and the scalars
 ``mean_power_W`` {sensor} (mean |power|), ``max_force_N`` {sensor}, ``n_hold`` (cycles in hold),
 ``n_limited`` (cycles in which a position, velocity or acceleration limit of the reference generator
-clipped some joint's reference).
+clipped some joint's reference), ``n_soft_limited`` (cycles in which the soft joint limit,
+``reference.soft_limit_margin``, slowed some joint).
 """
 
 from __future__ import annotations
@@ -67,6 +68,7 @@ def run_offline(cfg: ArmConfig, side: str, subject: str = "S1", targets: Sequenc
     power = {s: np.zeros(n) for s in SENSORS}
     t_s, mode, segment = np.zeros(n), np.empty(n, dtype=object), np.zeros(n, dtype=int)
     limited = np.zeros(n, dtype=bool)
+    soft = np.zeros(n, dtype=bool)
     seg_t0, seg_t1, final_err, touch = [], [], [], []
     k = 0
     for si, (a, b) in enumerate(plan):
@@ -84,6 +86,7 @@ def run_offline(cfg: ArmConfig, side: str, subject: str = "S1", targets: Sequenc
             # record (the sample fed to the controller and the reference it produced)
             t_s[k], mode[k], segment[k] = s.t_ns * 1e-9, ref.mode, si
             limited[k] = bool(np.any(ref.limited))
+            soft[k] = reference.core.soft_limited
             rec["q"][k], rec["dq"][k] = s.q, s.dq
             rec["q_ref"][k], rec["dq_ref"][k], rec["gamma"][k] = ref.q_ref, ref.dq_ref, est.gamma
             rec["human_q"][k] = sim.human_q
@@ -105,5 +108,6 @@ def run_offline(cfg: ArmConfig, side: str, subject: str = "S1", targets: Sequenc
                  "final_error_m": np.array(final_err), "touch_time_s": np.array(touch),
                  "mean_power_W": {s: float(np.mean(np.abs(power[s]))) for s in SENSORS},
                  "max_force_N": {s: float(np.max(np.linalg.norm(wrench[s][:, :3], axis=1))) for s in SENSORS},
-                 "n_hold": int(np.sum(mode == "hold")), "n_limited": int(np.sum(limited))}
+                 "n_hold": int(np.sum(mode == "hold")), "n_limited": int(np.sum(limited)),
+                 "n_soft_limited": int(np.sum(soft))}
     return out

@@ -130,6 +130,10 @@ SPEC: dict[str, Field] = {
     "reference.first_order.tau": _v7([0.08] * 7, 1e-4, 100.0, "s"),
     "reference.first_order.gain": _v7([0.25, 0.25, 0.3, 0.35, 1.0, 1.5, 1.5], 0.0, 100.0, "(rad/s)/(N·m)"),
     "reference.first_order.output": Field("str", "velocity", choices=("velocity", "position")),
+    "reference.soft_limit_margin": _v7(
+        [5.0 * _D] * 7, 0.0, 20.0 * _D, "rad",
+        "soft joint limit: within this of limits.q_min/q_max the velocity toward the limit is scaled by "
+        "distance / margin (0 = off; the hard limiter acts either way)"),
     "limits.q_min": _v7(_Q_MIN, _Q_MIN, _Q_MAX, "rad", "within the model's joint range (only narrows it)"),
     "limits.q_max": _v7(_Q_MAX, _Q_MIN, _Q_MAX, "rad", "within the model's joint range (only narrows it)"),
     "limits.dq_max": _v7([1.5, 1.5, 1.5, 2.0, 2.5, 2.5, 2.5], 1e-3, DRIVE_DQ_MAX, "rad/s", "at most the drive maxima"),
@@ -338,6 +342,14 @@ def _cross_check(values: dict[str, Any], arm: str) -> None:
         j = int(bad[0])
         raise ConfigError(
             f"config key 'limits.q_min' (arm {arm}): j{j + 1} minimum {lo[j]:g} is not below q_max {hi[j]:g}"
+        )
+    margin = values["reference.soft_limit_margin"]
+    bad = np.nonzero(2.0 * margin >= hi - lo)[0]
+    if bad.size:
+        j = int(bad[0])
+        raise ConfigError(
+            f"config key 'reference.soft_limit_margin' (arm {arm}): j{j + 1} margin {margin[j]:g} rad is not "
+            f"below half its range [{lo[j]:g}, {hi[j]:g}] rad (the two soft zones would meet)"
         )
     lo_a, hi_a = values["estimator.kalman.q_adapt_bounds"]
     if not lo_a <= 1.0 <= hi_a:

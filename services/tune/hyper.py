@@ -82,6 +82,9 @@ class Evaluation:
     max_force_n: float = 0.0   #: largest cuff force (N), against safety.max_wrench_force
     limit_margin_deg: float = math.nan  #: closest approach of q_ref to a joint limit (deg)
     n_wrench: int = 0          #: cycles with a sensor's wrench above safety.max_wrench_force / _torque
+    #: cycles in which the soft joint limit (reference.soft_limit_margin) slowed a joint: reported, not
+    #: a violation (it is the controller's own range end, in front of the safety limiter)
+    n_soft_limited: int = 0
 
     @property
     def all_touched(self) -> bool:
@@ -150,7 +153,7 @@ def evaluate(cfg: ArmConfig, gains: Gains, subject: str, targets: list[int], see
         task_error_m=err, touched=int(np.isfinite(out["touch_time_s"]).sum()), n_moves=len(out["touch_time_s"]),
         jerk_median=float(np.mean(np.median(jerk, axis=0))), n_hold=int(out["n_hold"]),
         n_limited=int(out.get("n_limited", 0)), max_force_n=float(max(out["max_force_N"].values())),
-        limit_margin_deg=margin, n_wrench=int(over.sum()))
+        limit_margin_deg=margin, n_wrench=int(over.sum()), n_soft_limited=int(out.get("n_soft_limited", 0)))
 
 
 def violations(e: Evaluation, ref: Evaluation, error_margin: float = 0.10,
@@ -292,7 +295,16 @@ BACKOFF = (1.0, 0.75, 0.5, 0.25, 0.0)
 
 
 def _hits_per_seed(seeds: list[int], evals: list[Evaluation]) -> list[dict]:
-    return [{"seed": sd, **e.limit_hits} for sd, e in zip(seeds, evals, strict=True)]
+    return [{"seed": sd, **e.limit_hits, "soft": e.n_soft_limited} for sd, e in zip(seeds, evals, strict=True)]
+
+
+def _config_fingerprint(cfg: ArmConfig) -> str:
+    """sha256 of the config the closed loop runs with (every key): a state file of a run with another
+    config (limits, soft margin, the subjects' simulation, ...) is refused, not silently reused."""
+    import hashlib
+    import json
+
+    return hashlib.sha256(json.dumps(cfg.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
 
 
 def fit_hyper(cfg: ArmConfig, train: list[str], holdout: str, *, seed: int = 1, budget: int = 60,
@@ -325,7 +337,8 @@ def fit_hyper(cfg: ArmConfig, train: list[str], holdout: str, *, seed: int = 1, 
     space = Space(g0, pd)
     meta = {"train": train, "holdout": holdout, "seed": seed, "budget": budget, "targets": targets,
             "settle_s": settle_s, "holdout_targets": holdout_targets, "repeats": repeats, "start": g0.key(),
-            "pd": pd, "step": step, "error_margin": error_margin, "search_margin": search_margin}
+            "pd": pd, "step": step, "error_margin": error_margin, "search_margin": search_margin,
+            "config": _config_fingerprint(cfg)}
     if train_seeds != 1:  # (a state file of a one-seed run stays valid)
         meta["train_seeds"] = train_seeds
     state = State(state_path, meta)
@@ -597,15 +610,18 @@ def run_hyper(args: argparse.Namespace) -> int:
         ["cycles with a safety limit acting: hold / limiter / wrench",
          " / ".join(str(sum(h[k] for h in v["limit_hits_per_seed_shipped"])) for k in ("hold", "limiter", "wrench")),
          f"{v['hold_cycles_tuned']} / {v['limited_cycles_tuned']} / {v['wrench_cycles_tuned']}", ""],
+        ["cycles with the soft joint limit slowing a joint (not a violation)",
+         str(sum(h["soft"] for h in v["limit_hits_per_seed_shipped"])),
+         str(sum(h["soft"] for h in v["limit_hits_per_seed_tuned"])), ""],
         ["max cuff force (N), closest joint limit (deg)",
          f"{v['max_force_n_shipped']:.1f}, {v['limit_margin_deg_shipped']:.1f}",
          f"{v['max_force_n_tuned']:.1f}, {v['limit_margin_deg_tuned']:.1f}", ""],
     ]
     print_table(head, rows, "validation on the held-out subject, paired per seed")
     head = ["back-off factor (1 = best candidate, 0 = shipped)", "power change (mean)",
-            *[f"seed {sd}: hold / limiter / wrench" for sd in v["seeds"]]]
+            *[f"seed {sd}: hold / limiter / wrench (soft)" for sd in v["seeds"]]]
     rows = [[f"{b['factor']:.2f}", f"{b['power_change_mean'] * 100:+.1f} %",
-             *[f"{h['hold']} / {h['limiter']} / {h['wrench']}" for h in b["limit_hits_per_seed"]]]
+             *[f"{h['hold']} / {h['limiter']} / {h['wrench']} ({h.get('soft', 0)})" for h in b["limit_hits_per_seed"]]]
             for b in v["backoff"]]
     print_table(head, rows, "safety limits on the held-out seeds (cycles in which each acted); the output is the "
                 "last row")

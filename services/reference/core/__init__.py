@@ -10,10 +10,10 @@
 """
 
 from services.reference.core.generator import GAMMA_ABS_MAX, STATES, ReferenceGenerator, TrackingTarget
-from services.reference.core.limits import VelocityLimiter, braking_speed, limit_velocity
+from services.reference.core.limits import VelocityLimiter, braking_speed, limit_velocity, soft_limit
 from services.reference.core.params import OUTPUTS, ReferenceParams
 
 __all__ = [
     "GAMMA_ABS_MAX", "OUTPUTS", "STATES", "ReferenceGenerator", "ReferenceParams", "TrackingTarget",
-    "VelocityLimiter", "braking_speed", "limit_velocity",
+    "VelocityLimiter", "braking_speed", "limit_velocity", "soft_limit",
 ]

@@ -339,6 +339,8 @@ class ArmReference:
                 self.counters["bilateral_off_cycles"] += 1
         target = fol.target() if mirror and fol.active and self.core.state != "hold" else None
         q_ref, dq_ref, limited, mode = self.core.step(gamma, s.q, target=target)
+        if self.core.soft_limited:
+            self.counters["soft_limit_cycles"] += 1
         if target is not None:
             if self.core.state == "hold":
                 fol.stop()

@@ -46,6 +46,11 @@ passes through the same limiter (position, velocity, acceleration, braking) and 
 discrepancy) and :class:`services.mirror.core.BilateralFeedback` gives the leader the follower's
 tracking error as a resisting torque.
 
+Soft limit: v_des (either scheme, after the mirror blend) passes :func:`.limits.soft_limit` first:
+within ``reference.soft_limit_margin`` of a position limit the velocity toward it is scaled by
+room / margin (never increased, never reversed), so a joint slows down before its range ends and the
+hard limiter below is the backstop.
+
 Limits: :mod:`.limits`; parameters: :mod:`.params`.
 """
 
@@ -61,7 +66,7 @@ from exo_ul8 import N_JOINTS
 from exo_ul8.errors import ConfigError, SafetyError
 from exo_ul8.messages import SCHEMES
 
-from .limits import VelocityLimiter, braking_speed
+from .limits import VelocityLimiter, braking_speed, soft_limit
 from .params import ReferenceParams
 
 log = logging.getLogger(__name__)
@@ -119,6 +124,7 @@ class ReferenceGenerator:
         self._reason = "not armed"
         self._has_pose = False  # False until a pose was frozen or armed
         self._hold_limited = np.zeros(n, dtype=bool)
+        self._soft = False  # the soft limit slowed a joint in the last step
 
     # -- read-only state
     @property
@@ -148,6 +154,12 @@ class ReferenceGenerator:
     def dq_ref(self) -> np.ndarray:
         """The last commanded velocity (rad/s), a copy (0 in hold)."""
         return np.array(self._dq)
+
+    @property
+    def soft_limited(self) -> bool:
+        """Whether the soft joint limit (``reference.soft_limit_margin``) slowed a joint in the last
+        admittance/mirror step (False after a hold step)."""
+        return self._soft
 
     def tracking_error(self, q_measured: np.ndarray) -> float:
         """max_j |q_ref[j] - q_measured[j]| (rad), NaN if any difference is NaN (as ``np.abs(q_ref - q).max()``,
@@ -262,6 +274,7 @@ class ReferenceGenerator:
         velocity is the mirror blend (module docstring) and the mode "mirror"; a malformed target
         (shape, non-finite, assist outside [0, 1]) raises SafetyError and changes nothing."""
         if self._state == "hold":
+            self._soft = False
             return self._hold_output(q_measured)
         p = self._p
         if target is not None:
@@ -303,6 +316,8 @@ class ReferenceGenerator:
             va = np.array(v)
             self._blend_target(va, target)
             v = va.tolist()
+        if k.soft:
+            v, self._soft = soft_limit(v, q, k.q_min, k.q_max, k.inv_margin)
         dq, limited = self._limiter.limit(v, q, self._dq)
         dt = p.dt
         q_new = []
@@ -340,12 +355,14 @@ class ReferenceGenerator:
 class _Consts:
     """The per-joint parameters of :class:`ReferenceParams` the step uses, as float lists."""
 
-    __slots__ = ("kp", "kd_dt", "e_fo", "b_fo", "q_min", "q_max")
+    __slots__ = ("kp", "kd_dt", "e_fo", "b_fo", "q_min", "q_max", "inv_margin", "soft")
 
     def __init__(self, p: ReferenceParams):
         self.kp, self.kd_dt = p.kp.tolist(), p.kd_dt.tolist()
         self.e_fo, self.b_fo = p.e_fo.tolist(), p.b_fo.tolist()
         self.q_min, self.q_max = p.q_min.tolist(), p.q_max.tolist()
+        self.inv_margin = [1.0 / m if m > 0.0 else 0.0 for m in p.soft_margin.tolist()]
+        self.soft = any(m > 0.0 for m in self.inv_margin)
 
 
 def _check_target(target: TrackingTarget) -> TrackingTarget:

@@ -1,6 +1,10 @@
 """Per-cycle joint velocity limits of the reference (pure, numpy). Units: q in rad, dq in rad/s,
 ddq in rad/s^2, Δt in s.
 
+Soft limit (:func:`soft_limit`, before the limits below, ``reference.soft_limit_margin``): within the
+margin of a position limit the velocity toward it is scaled by room / margin, so the reference slows
+down before the hard limits and they are the backstop, not the usual way a joint stops.
+
 Limits (:func:`limit_velocity`, every admittance cycle, for ANY input): with dv = ddq_max Δt,
 
 - |dq_ref[k] - dq_ref[k-1]| <= dv (acceleration), |dq_ref[k]| <= dq_max (velocity),
@@ -38,6 +42,38 @@ def braking_speed(room_rad: np.ndarray, dt_s: float, dv_rad_s: np.ndarray) -> np
     R = np.asarray(room_rad, dtype=np.float64) / dt_s
     n = np.floor((np.sqrt(1.0 + 8.0 * R / dv_rad_s) - 1.0) * 0.5)
     return R / (n + 1.0) + (0.5 * dv_rad_s) * n
+
+
+def soft_limit(v_des: list[float], q: list[float], q_min: list[float], q_max: list[float],
+               inv_margin: list[float]) -> tuple[list[float], bool]:
+    """The soft joint limit (``reference.soft_limit_margin``), before :class:`VelocityLimiter`: a joint
+    nearer than its margin m to a limit, moving toward it, gets v_des scaled by (room / m), room >= 0
+    the distance (rad) to that limit at the cycle's start; velocities away from the limit and joints
+    outside the zone are unchanged (plain float lists (7,), rad/s and rad; ``inv_margin`` 1/m, 0 where
+    the zone is off). Returns (velocities, whether any joint was scaled).
+
+    What it guarantees, for any input: |v| never grows and never changes sign (it can only slow a joint
+    toward its limit, so it cannot move an arm the admittance would not); inside the zone the
+    approach is exponential, room[k+1] = room[k] (1 - v_des Δt / m) > 0 while v_des < m / Δt (8.7
+    rad/s for 5 deg at 100 Hz, above every drive's maximum), so the position limit is approached but
+    not reached; the hard limiter (braking, acceleration) stays the backstop for what the zone does
+    not catch (a very small margin, a fast entry into the zone).
+    The person feels the range's end as a growing damping, not as the limiter's braking at ddq_max."""
+    out: list[float] = []
+    hit = False
+    for vj, qj, lo, hi, im in zip(v_des, q, q_min, q_max, inv_margin, strict=True):
+        if im > 0.0:
+            if vj > 0.0:
+                s = (hi - qj) * im
+            elif vj < 0.0:
+                s = (qj - lo) * im
+            else:
+                s = 1.0
+            if s < 1.0:
+                vj = vj * s if s > 0.0 else 0.0
+                hit = True
+        out.append(vj)
+    return out, hit
 
 
 def limit_velocity(

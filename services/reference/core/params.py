@@ -41,6 +41,7 @@ class ReferenceParams:
     dq_max: np.ndarray  #: rad/s
     ddq_max: np.ndarray  #: rad/s^2
     dv: np.ndarray  #: ddq_max Δt, rad/s per cycle
+    soft_margin: np.ndarray  #: reference.soft_limit_margin, rad (0 = no soft zone at that joint)
     stiffness: np.ndarray  #: mirror.stiffness, (rad/s)/rad
     k_track: np.ndarray  #: effective mirror spring min(stiffness, 1/Δt), (rad/s)/rad
 
@@ -65,5 +66,5 @@ class ReferenceParams:
             kd_dt=kd / dt, inv_dt=rate, tau=tau, gain=gain, e_fo=1.0 - one_minus_e,
             b_fo=gain * one_minus_e, coast=dt / one_minus_e, q_min=_arr(cfg, "limits.q_min"),
             q_max=_arr(cfg, "limits.q_max"), dq_max=_arr(cfg, "limits.dq_max"),
-            ddq_max=ddq_max, dv=ddq_max * dt, stiffness=stiffness, k_track=np.minimum(stiffness, rate),
+            ddq_max=ddq_max, dv=ddq_max * dt, soft_margin=_arr(cfg, "reference.soft_limit_margin"), stiffness=stiffness, k_track=np.minimum(stiffness, rate),
         )

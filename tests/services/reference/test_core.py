@@ -198,7 +198,8 @@ def test_braking_speed_is_the_exact_discrete_bound(room, dt, ddq):
 
 
 def test_braking_stops_exactly_at_the_limit():
-    cfg = BASE.with_changes({"reference.scheme": "B", "reference.first_order.gain": [5.0] * 7})
+    cfg = BASE.with_changes({"reference.scheme": "B", "reference.first_order.gain": [5.0] * 7,
+                             "reference.soft_limit_margin": [0.0] * 7})  # the hard limiter alone
     gen = ReferenceGenerator(cfg)
     lo, hi = cfg["limits.q_min"], cfg["limits.q_max"]
     gen.arm((lo + hi) / 2)
@@ -234,6 +235,9 @@ def config_and_stream(draw):
         "reference.pd.kp": vec(0.0, 100.0), "reference.pd.kd": vec(0.0, 10.0),
         "reference.pd.filter_hz": draw(st.floats(0.01, 1000.0)),
         "reference.first_order.tau": vec(1e-4, 100.0), "reference.first_order.gain": vec(0.0, 100.0),
+        # soft zones of any size, 0 (off) included, overlapping ones too (unchecked config)
+        "reference.soft_limit_margin": draw(st.lists(st.one_of(st.just(0.0), st.floats(1e-6, 2.0)),
+                                                     min_size=7, max_size=7)),
     }
     big = st.floats(allow_nan=False, allow_infinity=False)  # up to ±1.8e308
     fmax = float(np.finfo(float).max)

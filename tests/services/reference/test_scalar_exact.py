@@ -104,6 +104,15 @@ class _ArrayOracle:
             else:
                 v *= 1.0 - target.assist
                 v += target.assist * v_track
+        m = p.soft_margin
+        if np.any(m > 0.0):  # the soft limit: v toward a limit within the margin scaled by room / margin
+            on = m > 0.0
+            inv = np.divide(1.0, m, out=np.zeros(7), where=on)
+            up = np.multiply(np.subtract(p.q_max, q), inv)
+            dn = np.multiply(np.subtract(q, p.q_min), inv)
+            scale = np.where(v > 0.0, up, np.where(v < 0.0, dn, 1.0))
+            slow = on & (scale < 1.0)
+            v = np.where(slow, np.where(scale > 0.0, np.multiply(v, scale), 0.0), v)
         dq, limited = self.limit(v, q, dq_prev, first)
         q_next = q + np.multiply(dq, p.dt)
         np.maximum(q_next, p.q_min, out=q_next)
