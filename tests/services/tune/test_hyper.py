@@ -167,6 +167,11 @@ def test_state_of_another_run_is_refused(tmp_path, monkeypatch):
     assert json.loads(state.read_text())["meta"]["seed"] == 1
     with pytest.raises(ExoError, match="another run"):
         H.fit_hyper(CFG, ["S1"], "S3", seed=2, budget=2, repeats=1, state_path=state)
+    # the same arguments with another config (here the soft joint limit off): its evaluations are not reused
+    other = CFG.with_changes({"reference.soft_limit_margin": [0.0] * 7})
+    with pytest.raises(ExoError, match="another run"):
+        H.fit_hyper(other, ["S1"], "S3", seed=1, budget=2, repeats=1, state_path=state)
+    H.fit_hyper(CFG, ["S1"], "S3", seed=1, budget=2, repeats=1, state_path=state)  # its own config: resumes
 
 
 def test_cli_errors(capsys, tmp_path):
