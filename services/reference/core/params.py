@@ -66,5 +66,6 @@ class ReferenceParams:
             kd_dt=kd / dt, inv_dt=rate, tau=tau, gain=gain, e_fo=1.0 - one_minus_e,
             b_fo=gain * one_minus_e, coast=dt / one_minus_e, q_min=_arr(cfg, "limits.q_min"),
             q_max=_arr(cfg, "limits.q_max"), dq_max=_arr(cfg, "limits.dq_max"),
-            ddq_max=ddq_max, dv=ddq_max * dt, soft_margin=_arr(cfg, "reference.soft_limit_margin"), stiffness=stiffness, k_track=np.minimum(stiffness, rate),
+            ddq_max=ddq_max, dv=ddq_max * dt, soft_margin=_arr(cfg, "reference.soft_limit_margin"),
+            stiffness=stiffness, k_track=np.minimum(stiffness, rate),
         )

@@ -45,7 +45,8 @@ def test_soft_limit_only_slows_toward_a_limit_and_never_reverses(case):
         if margin[j] == 0.0 or v[j] == 0.0 or room >= margin[j]:
             assert out[j] == v[j], j  # off, at rest, or outside the zone: untouched
         else:
-            assert out[j] == pytest.approx(v[j] * max(room, 0.0) / margin[j], rel=1e-12, abs=1e-300), j  # (subnormal v: absolute)
+            expected = v[j] * max(room, 0.0) / margin[j]
+            assert out[j] == pytest.approx(expected, rel=1e-12, abs=1e-300), j  # abs: a subnormal v
             changed = True
     assert hit == changed
 
@@ -69,7 +70,8 @@ def _push(margin: list[float], torque: float, cycles: int) -> tuple[np.ndarray, 
 
 
 def test_a_push_into_the_range_end_slows_down_and_the_hard_limiter_never_acts():
-    # 0.5 N·m toward q_max for 10 s (below every velocity limit): the shipped admittance would cross every joint's range several times
+    # 0.5 N·m toward q_max for 10 s (below every velocity limit): the shipped admittance alone would
+    # cross every joint's range several times
     qs, dqs, lims, soft = _push(BASE["reference.soft_limit_margin"].tolist(), 0.5, 1000)
     assert not lims.any(), np.argwhere(lims)[:3]  # no position, braking, velocity or acceleration clip
     assert np.all(qs < HI) and np.all(qs[-1] > HI - math.radians(2.0))  # within 2 deg of q_max, never on it
