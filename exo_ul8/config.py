@@ -67,6 +67,10 @@ TABLE_I_NEG = [15.62, 8.90, 11.63, 8.76, 1.42, 1.55, 1.98]
 #: default white-noise std per wrench axis [fx fy fz tx ty tz] (N, N·m) of ``estimator.kalman.sensor_noise_*``:
 #: an ATI Mini40-class sensor's resolution order (0.15 N force, 0.05 m x that in torque)
 SENSOR_NOISE_DEFAULT = [0.15, 0.15, 0.15, 0.0075, 0.0075, 0.0075]
+#: default spectral density of the wrench-rate derivative per axis (N^2/s^3, (N·m)^2/s^3) of
+#: ``estimator.kalman.q_wrench_rate_*`` (wrench_order 2): the order of the simulated subjects' tuned values
+#: (docs/tuning.md), torque axes 0.05 m squared x the force axes' as in SENSOR_NOISE_DEFAULT
+WRENCH_RATE_Q_DEFAULT = [1000.0, 1000.0, 1000.0, 2.5, 2.5, 2.5]
 
 SPEC: dict[str, Field] = {
     "loop.rate_hz": Field("float", 100.0, lo=10.0, hi=5000.0, unit="Hz", doc="control/sample rate"),
@@ -100,6 +104,19 @@ SPEC: dict[str, Field] = {
     "estimator.kalman.q_wrench_handle": Field(
         "float", [100.0, 100.0, 100.0, 1.0, 1.0, 1.0], (6,), 1e-9, 1e9, unit="N^2/s (fx fy fz), (N·m)^2/s (tx ty tz)",
         doc="wrench model: process noise of the handle sensor's wrench per axis"),
+    "estimator.kalman.wrench_order": Field(
+        "int", 1, lo=1, hi=2,
+        doc="wrench model: 1 = a random walk per wrench axis (q_wrench_*), 2 = constant rate per axis, state "
+            "[F; dF/dt], white-noise rate derivative of spectral density q_wrench_rate_* (docs/tuning.md)"),
+    "estimator.kalman.q_wrench_rate_upper": Field(
+        "float", WRENCH_RATE_Q_DEFAULT, (6,), 1e-9, 1e12, unit="N^2/s^3 (fx fy fz), (N·m)^2/s^3 (tx ty tz)",
+        doc="wrench_order 2: spectral density of the upper-arm sensor's wrench-rate derivative per axis"),
+    "estimator.kalman.q_wrench_rate_forearm": Field(
+        "float", WRENCH_RATE_Q_DEFAULT, (6,), 1e-9, 1e12, unit="N^2/s^3 (fx fy fz), (N·m)^2/s^3 (tx ty tz)",
+        doc="wrench_order 2: spectral density of the forearm sensor's wrench-rate derivative per axis"),
+    "estimator.kalman.q_wrench_rate_handle": Field(
+        "float", WRENCH_RATE_Q_DEFAULT, (6,), 1e-9, 1e12, unit="N^2/s^3 (fx fy fz), (N·m)^2/s^3 (tx ty tz)",
+        doc="wrench_order 2: spectral density of the handle sensor's wrench-rate derivative per axis"),
     "estimator.kalman.q_adapt_tau_s": Field(
         "float", 0.0, lo=0.0, hi=60.0, unit="s",
         doc="wrench model only: window of the innovation-adaptive process noise (Mohamed & Schwarz 1999: "
@@ -347,6 +364,15 @@ def _cross_check(values: dict[str, Any], arm: str) -> None:
         raise ConfigError(
             f"config key 'estimator.kalman.q_adapt_tau_s' (arm {arm}): the adaptive Q needs estimator.kalman.model = "
             f"'wrench', got {values['estimator.kalman.model']!r}")
+    if values["estimator.kalman.wrench_order"] == 2:
+        if values["estimator.kalman.model"] != "wrench":
+            raise ConfigError(
+                f"config key 'estimator.kalman.wrench_order' (arm {arm}): 2 (the constant-rate wrench model) needs "
+                f"estimator.kalman.model = 'wrench', got {values['estimator.kalman.model']!r}")
+        if values["estimator.kalman.q_adapt_tau_s"] > 0.0:
+            raise ConfigError(
+                f"config key 'estimator.kalman.q_adapt_tau_s' (arm {arm}): the adaptive Q is for "
+                "estimator.kalman.wrench_order = 1 (the random walk); wrench_order 2 has a fixed Q")
     if values["estimator.kalman.r_model"] == "sensor" and values["estimator.kalman.model"] != "per_cuff":
         raise ConfigError(
             f"config key 'estimator.kalman.r_model' (arm {arm}): 'sensor' needs estimator.kalman.model = "

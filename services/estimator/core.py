@@ -15,7 +15,9 @@ Jacobians J_s (6, 7) in m/rad (linear rows) and 1 (angular rows), Δt in s.
   (``r_model = "sensor"``) its R is R_k = J_s^T Σ_s J_s at the sample's pose
   (:func:`sensor_noise_covariance`). ``model="wrench"`` (opt-in, beyond the paper): the state is the
   three sensors' wrenches (18), R = diag(σ²) the sensor noise itself, Γ̂ = Σ_s J_s^T x̂_s; optionally
-  with an innovation-adaptive Q (``q_adapt``, Mohamed & Schwarz 1999). docs/tuning.md.
+  with an innovation-adaptive Q (``q_adapt``, Mohamed & Schwarz 1999), or (``wrench_order=2``) a
+  constant-rate state [F; dF/dt] per wrench axis with a white-noise rate derivative
+  (:func:`rate_process_noise`). docs/tuning.md.
 - :func:`comfort_level` (eq. 6, Table I).
 - :class:`Estimator`: the per-arm convenience wrapper the service runs (model Jacobians at the
   sample's pose -> contributions -> both schemes -> comfort -> :class:`TorqueEstimate`).
@@ -62,6 +64,10 @@ _SELECT: np.ndarray = np.eye(len(SENSORS) * N_JOINTS)[MEAS_INDEX]
 #: H_MEAS: every cuff measures the whole Γ); "per_cuff" = state z̄ (15) (each cuff's own share, a
 #: random walk each), H = I15, output Γ̂ = H_MEAS^T z̄ = Σ_s (J_s^T F_s)_j (beyond the paper)
 KALMAN_MODELS: tuple[str, ...] = ("paper", "per_cuff", "wrench")
+#: the wrench model's process models (``estimator.kalman.wrench_order``): 1 = a random walk per wrench axis
+#: (state = the 18 wrench axes), 2 = constant rate per axis (state = [F (18); dF/dt (18)], white-noise rate
+#: derivative: the continuous white-noise acceleration model of Bar-Shalom, Li & Kirubarajan 2001, 6.2.2)
+WRENCH_ORDERS: tuple[int, ...] = (1, 2)
 #: size of the "wrench" model's state and measurement: the three sensors' wrenches [fx fy fz tx ty tz]
 N_WRENCH: int = 6 * len(SENSORS)  # 18
 #: (18, 7) 1.0 where wrench axis row's sensor reaches the joint, else 0.0 (Γ̂ = x̂ @ (J_stacked * this))
@@ -137,6 +143,21 @@ def sensor_noise_covariance(jacobians: Any, sensor_noise: Any, out: np.ndarray |
         A = np.asarray(J, dtype=np.float64)[:, :n] * sg[:, None]  # diag(σ) J_s (6, n)
         R[a:b, a:b] = A.T @ A
     return R
+
+
+def rate_process_noise(q_rate: Any, dt: float) -> np.ndarray:
+    """Per-step process covariance (36, 36) of the constant-rate wrench model, state [F (18); dF/dt (18)]:
+    the exact discretisation of a white-noise rate derivative of spectral density q_rate (18,) per axis
+    (N^2/s^3, (N·m)^2/s^3), Q_i = q_i [[Δt^3/3, Δt^2/2], [Δt^2/2, Δt]] per axis (Bar-Shalom, Li &
+    Kirubarajan 2001, eq. 6.2.2-12), no coupling across axes."""
+    q = np.asarray(q_rate, dtype=np.float64)
+    d = float(dt)
+    Q = np.zeros((2 * N_WRENCH, 2 * N_WRENCH))
+    i = np.arange(N_WRENCH)
+    Q[i, i] = q * (d ** 3 / 3.0)
+    Q[i, i + N_WRENCH] = Q[i + N_WRENCH, i] = q * (d ** 2 / 2.0)
+    Q[i + N_WRENCH, i + N_WRENCH] = q * d
+    return Q
 
 
 def measurement_vector(contrib: Mapping[str, np.ndarray] | np.ndarray) -> np.ndarray:
@@ -259,8 +280,17 @@ class KalmanEstimator:
     H = I15, the same R, and the output Γ̂_j = Σ_s x_{s,j} over the cuffs that reach joint j
     (Γ̂ = H^T x with the paper's H). Same eq. 13-17 otherwise (Pm[0] = Δt Q, x̂[0] = 0, Joseph form).
 
-    Units: ``q`` process noise intensity (N·m)^2/s ((7,) paper, (15,) per_cuff), ``r_*`` measurement
-    variances (N·m)^2, ``dt`` s.
+    Model ``"wrench"`` (opt-in, beyond the paper): the state is the three sensors' wrenches (18), a random
+    walk per axis (``wrench_order=1``, per-step covariance Δt diag(q)), H = I18, R = diag(σ^2) of the
+    sensor noise, output Γ̂ = Σ_s J_s^T x̂_s at the sample's pose. ``wrench_order=2``: the state is
+    [F (18); dF/dt (18)], F[k+1] = F[k] + Δt dF[k], the rate driven by white noise of spectral density
+    q (18) per axis (Q = :func:`rate_process_noise`, the exact discretisation), H = [I18 0]: 18 independent
+    2 x 2 filters (every matrix of the recursion is block-diagonal per axis: exact zeros elsewhere),
+    run as one 36-state filterpy recursion and one precomputed-gain product per step, M[k] =
+    [(I - K H) F, K]. Same eq. 13-17 otherwise (Pm[0] = the per-step Q, x̂[0] = 0, Joseph form).
+
+    Units: ``q`` process noise intensity (N·m)^2/s ((7,) paper, (15,) per_cuff; wrench N^2/s and
+    (N·m)^2/s, order 2 N^2/s^3 and (N·m)^2/s^3), ``r_*`` measurement variances (N·m)^2, ``dt`` s.
 
     Speed (decided here): the covariance/gain recursion (eq. 14, 15, 17) does not depend on the data.
     Whenever the noise model is set (construction, :meth:`reset`, :meth:`set_noise`) filterpy's own
@@ -279,32 +309,45 @@ class KalmanEstimator:
 
     def __init__(self, q: Any, r_upper: Any, r_forearm: Any, r_handle: Any, dt: float, *,
                  model: str = "paper", rtol: float = 1e-15, max_schedule: int = 500,
-                 sensor_noise: Any | None = None, q_adapt: tuple[float, float, float] | None = None):
+                 sensor_noise: Any | None = None, q_adapt: tuple[float, float, float] | None = None,
+                 wrench_order: int = 1):
         if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0.0):
             raise ConfigError(f"loop.rate_hz: the time step must be a finite number > 0 s, got {dt!r}")
         if not (0.0 < rtol < 1e-3) or max_schedule < 1:
             raise ValueError(f"rtol must be in (0, 1e-3) and max_schedule >= 1, got {rtol}, {max_schedule}")
         if model not in KALMAN_MODELS:
             raise ConfigError(f"estimator.kalman.model: {model!r} is not one of {list(KALMAN_MODELS)}")
+        if wrench_order not in WRENCH_ORDERS or isinstance(wrench_order, bool):
+            raise ConfigError(f"estimator.kalman.wrench_order: {wrench_order!r} is not one of {list(WRENCH_ORDERS)}")
+        if wrench_order == 2 and model != "wrench":
+            raise ConfigError(f"estimator.kalman.wrench_order: 2 (constant-rate wrench) needs estimator.kalman.model = "
+                              f"'wrench', got {model!r}")
+        if wrench_order == 2 and q_adapt is not None:
+            raise ConfigError("estimator.kalman.q_adapt_tau_s: the adaptive Q is for estimator.kalman.wrench_order = 1 "
+                              "(the random walk); the constant-rate model's Q is fixed")
         self.model: str = model
+        #: wrench model: 1 = a random walk per wrench axis, 2 = constant rate per axis, state [F (18); dF/dt (18)]
+        self.wrench_order: int = int(wrench_order)
+        self._order2 = order2 = self.wrench_order == 2
         self._rtol, self._max_schedule = float(rtol), int(max_schedule)
         wrench = model == "wrench"
-        self._nx = nx = {"paper": N_JOINTS, "per_cuff": N_MEAS, "wrench": N_WRENCH}[model]
+        self._nx = nx = 2 * N_WRENCH if order2 else {"paper": N_JOINTS, "per_cuff": N_MEAS, "wrench": N_WRENCH}[model]
         #: the measurement's size, its selection from the input buffer (z = sel @ buffer.ravel())
         self._nz = nz = N_WRENCH if wrench else N_MEAS
         self._sel = np.eye(N_WRENCH) if wrench else _SELECT
         self._meas_index = np.arange(N_WRENCH) if wrench else MEAS_INDEX
-        self._H = H_MEAS.copy() if model == "paper" else np.eye(nx)
+        self._H = H_MEAS.copy() if model == "paper" else np.eye(nz, nx)  # order 2: [I18 0], F observed
         #: Γ̂ = _G @ x̂ (per_cuff), None when the state is Γ̂ itself (paper) or Γ̂ depends on the pose (wrench)
         self._G: np.ndarray | None = np.ascontiguousarray(H_MEAS.T) if model == "per_cuff" else None
         self._kf = FilterpyRecursion(dim_x=nx, dim_z=nz)
-        self._kf.F = np.eye(nx)
+        self._kf.F = np.eye(nx)  # order 2: its upper right block Δt I is set with Δt (_set_params)
         self._kf.H = self._H.copy()
         n_in = N_WRENCH if wrench else len(SENSORS) * N_JOINTS
         self._v = np.zeros(nx + n_in)  # [x̂ (n); stacked contributions (21) | wrenches (18)]
         #: view into _v: the stacked contributions (3, 7), or the wrenches (3, 6) of the wrench model
         self._c = self._v[nx:].reshape(len(SENSORS), n_in // len(SENSORS))
         self._x = self._v[:nx]  # view into _v: the state x̂
+        self._xF = self._x[:N_WRENCH]  # wrench model: the wrenches of the state (order 2: without their rates)
         self._xn = np.zeros(nx)
         self._g = np.zeros(N_JOINTS)  # per_cuff, wrench: Γ̂ of the last step
         self._Jw = np.zeros((N_WRENCH, N_JOINTS))  # wrench: the stacked Jacobians of the step
@@ -322,7 +365,7 @@ class KalmanEstimator:
         self._adapt: tuple[float, float, float] | None = None
         if q_adapt is not None:
             self._set_adapt(q_adapt)
-        self._P0 = self.dt * np.diag(self._q)
+        self._P0 = self._initial_P()
         self._initial: _Schedule | None = None
         if self._adapt is not None:
             self._load_adaptive(np.diag(self._P0).copy())
@@ -336,15 +379,18 @@ class KalmanEstimator:
     def _set_params(self, q: Any, r_upper: Any, r_forearm: Any, r_handle: Any, dt: float) -> None:
         if self.model == "wrench":  # q (18) = q_wrench_*, r_* = the variances (6,) of sensor_noise_*
             qa = np.asarray(q, dtype=np.float64)
+            key = "q_wrench_rate" if self._order2 else "q_wrench"
             if qa.shape != (N_WRENCH,):
-                raise ConfigError(f"estimator.kalman.q_wrench_upper/forearm/handle: expected {N_WRENCH} values "
+                raise ConfigError(f"estimator.kalman.{key}_upper/forearm/handle: expected {N_WRENCH} values "
                                   f"(6 per sensor) in all, got shape {qa.shape}")
-            self._q = np.concatenate([_vector(f"estimator.kalman.q_wrench_{s}", qa[6 * i:6 * i + 6], 6, positive=True)
+            self._q = np.concatenate([_vector(f"estimator.kalman.{key}_{s}", qa[6 * i:6 * i + 6], 6, positive=True)
                                       for i, s in enumerate(SENSORS)])
             self._r = np.concatenate([_vector(f"estimator.kalman.sensor_noise_{s} (variance)", v, 6, positive=True)
                                       for s, v in zip(SENSORS, (r_upper, r_forearm, r_handle), strict=True)])
             self.dt = float(dt)
-            self._kf.Q = self.dt * np.diag(self._q)
+            if self._order2:  # F = [[I, Δt I], [0, I]]: F[k+1] = F[k] + Δt dF[k]
+                self._kf.F[:N_WRENCH, N_WRENCH:] = self.dt * np.eye(N_WRENCH)
+            self._kf.Q = rate_process_noise(self._q, self.dt) if self._order2 else self.dt * np.diag(self._q)
             self._kf.R = np.diag(self._r)
             return
         if self.model == "paper":
@@ -366,6 +412,12 @@ class KalmanEstimator:
         self.dt = float(dt)
         self._kf.Q = self.dt * np.diag(self._q)
         self._kf.R = np.diag(self._r)
+
+    def _initial_P(self) -> np.ndarray:
+        """Pm[0] of eq. 13: Δt Q, the process noise of one step (order 2: its exact discretisation, rate_process_noise)."""
+        if self._order2:
+            return self._kf.Q.copy()
+        return self.dt * np.diag(self._q)
 
     def _set_sigma(self, sensor_noise: Any | None) -> None:
         if sensor_noise is None:
@@ -458,7 +510,10 @@ class KalmanEstimator:
     def _gain_matrix(self, K: np.ndarray) -> np.ndarray:
         """M = [I - K H, K S] (n, n + 21) of eq. 16 on [x̂; C]; per_cuff: [M; G M] (15 + 7 rows), so one
         product gives the new state and Γ̂ = G x̂ together."""
-        M = np.hstack((np.eye(self._nx) - K @ self._H, K @ self._sel))
+        IKH = np.eye(self._nx) - K @ self._H
+        if self._order2:  # x̂ = (I - K H) F x̂[k-1] + K z: the prediction is not the identity
+            IKH = IKH @ self._kf.F
+        M = np.hstack((IKH, K @ self._sel))
         return M if self._G is None else np.vstack((M, self._G @ M))
 
     def _schedule_from(self, P_start: np.ndarray) -> _Schedule:
@@ -505,7 +560,7 @@ class KalmanEstimator:
         P_now = self.P
         self._set_params(q, r_upper, r_forearm, r_handle, dt)
         self._set_sigma(sensor_noise)
-        self._P0 = self.dt * np.diag(self._q)
+        self._P0 = self._initial_P()
         self._initial = None  # recomputed on the next reset()
         if self._adapt is not None:
             self._load_adaptive(np.diag(P_now).copy())
@@ -525,7 +580,11 @@ class KalmanEstimator:
             if self._initial is None:
                 self._initial = self._schedule_from(self._P0)
             self._load(self._initial)
-        self._x[:] = 0.0 if gamma0 is None else _vector("gamma0", gamma0, self._nx)
+        if self._order2 and gamma0 is not None and np.shape(gamma0) == (N_WRENCH,):  # wrenches, at rest
+            self._x[:] = 0.0
+            self._xF[:] = _vector("gamma0", gamma0, N_WRENCH)
+        else:
+            self._x[:] = 0.0 if gamma0 is None else _vector("gamma0", gamma0, self._nx)
         if self._G is not None:
             self._g[:] = self._G.dot(self._x)
         elif self.model == "wrench":
@@ -664,7 +723,7 @@ class KalmanEstimator:
         Jw = self._Jw  # the three Jacobians stacked (18, 7), columns past each sensor's reach zeroed
         Jw[0:6], Jw[6:12], Jw[12:18] = Js[0], Js[1], Js[2]
         np.multiply(Jw, _WRENCH_REACH, out=Jw)
-        g = self._x.dot(Jw)
+        g = self._xF.dot(Jw)
         self._g[:] = g
         return g
 
@@ -747,16 +806,22 @@ def kalman_args(cfg: Any) -> tuple[str, tuple[np.ndarray, np.ndarray, np.ndarray
     """(``estimator.kalman.model``, (q, r_upper, r_forearm, r_handle, Δt)) of an arm config: q is
     ``estimator.kalman.q`` (7) for the paper model, [q_upper; q_forearm; q_handle] (15) for per_cuff,
     [q_wrench_upper; q_wrench_forearm; q_wrench_handle] (18) for wrench (whose r_* are the per-axis
-    variances sensor_noise_s^2, (6,) each)."""
+    variances sensor_noise_s^2, (6,) each); with ``wrench_order`` 2 q is [q_wrench_rate_*] (18) instead."""
     model = cfg["estimator.kalman.model"]
     if model == "wrench":  # q_wrench_* (18) and the variances of sensor_noise_* (6 per sensor)
-        q = np.concatenate([cfg[f"estimator.kalman.q_wrench_{s}"] for s in SENSORS])
+        key = "q_wrench_rate" if kalman_wrench_order(cfg) == 2 else "q_wrench"
+        q = np.concatenate([cfg[f"estimator.kalman.{key}_{s}"] for s in SENSORS])
         r = [np.asarray(cfg[f"estimator.kalman.sensor_noise_{s}"], dtype=np.float64) ** 2 for s in SENSORS]
         return model, (q, r[0], r[1], r[2], cfg.dt)
     q = (cfg["estimator.kalman.q"] if model == "paper"
          else np.concatenate([cfg[f"estimator.kalman.q_{s}"] for s in SENSORS]))
     return model, (q, cfg["estimator.kalman.r_upper"], cfg["estimator.kalman.r_forearm"],
                    cfg["estimator.kalman.r_handle"], cfg.dt)
+
+
+def kalman_wrench_order(cfg: Any) -> int:
+    """``estimator.kalman.wrench_order`` of an arm config (1 when the model is not "wrench")."""
+    return int(cfg["estimator.kalman.wrench_order"]) if cfg["estimator.kalman.model"] == "wrench" else 1
 
 
 def kalman_sensor_noise(cfg: Any) -> np.ndarray | None:
@@ -779,7 +844,8 @@ def kalman_q_adapt(cfg: Any) -> tuple[float, float, float] | None:
 def kalman_from_config(cfg: Any) -> KalmanEstimator:
     """Scheme B's filter of the config's ``estimator.kalman.*`` (model and noise), from eq. 13."""
     model, args = kalman_args(cfg)
-    return KalmanEstimator(*args, model=model, sensor_noise=kalman_sensor_noise(cfg), q_adapt=kalman_q_adapt(cfg))
+    return KalmanEstimator(*args, model=model, sensor_noise=kalman_sensor_noise(cfg), q_adapt=kalman_q_adapt(cfg),
+                           wrench_order=kalman_wrench_order(cfg))
 
 
 class Estimator:
@@ -830,7 +896,8 @@ class Estimator:
         sig = kalman_sensor_noise(cfg)
         r_model = cfg["estimator.kalman.r_model"]
         if model != self.kalman.model or r_model != self.kalman.r_model or \
-                kalman_q_adapt(cfg) != self.kalman.q_adapt:  # another model: a new filter from eq. 13
+                kalman_q_adapt(cfg) != self.kalman.q_adapt or \
+                kalman_wrench_order(cfg) != self.kalman.wrench_order:  # another model: a new filter from eq. 13
             log.info("%s arm: scheme B model %s/%s -> %s/%s (filter reset)", self.arm, self.kalman.model,
                      self.kalman.r_model, model, r_model)
             kalman = kalman_from_config(cfg)
