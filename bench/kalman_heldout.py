@@ -34,7 +34,14 @@ from bench.common import save_to  # noqa: E402
 from exo_ul8 import SENSORS  # noqa: E402
 from exo_ul8.messages import SensorSample  # noqa: E402
 from exo_ul8.model import ArmModel  # noqa: E402
-from services.estimator.core import Estimator, KalmanEstimator, kalman_args, kalman_q_adapt, kalman_sensor_noise  # noqa: E402
+from services.estimator.core import (  # noqa: E402
+    Estimator,
+    KalmanEstimator,
+    kalman_args,
+    kalman_q_adapt,
+    kalman_sensor_noise,
+    kalman_wrench_order,
+)
 from services.tune import kalman as K  # noqa: E402
 from services.tune.recording import contributions  # noqa: E402
 
@@ -59,8 +66,8 @@ def nis_check(cfg, c) -> K.FilterCheck:
     if model == "wrench":
         w = [c.wrench[s].reshape(-1, 18) for s in sl]
         r = np.concatenate([r_u, r_f, r_h])
-        if adapt is None:
-            return K.check_filter(w, q, r, dt, "wrench")
+        if adapt is None:  # fixed Q: the steady-state filter (order 2: the constant-rate model)
+            return K.check_filter(w, q, r, dt, "wrench", kalman_wrench_order(cfg))
         return K.check_filter_core(w, [c.jac[s] for s in sl], lambda: KalmanEstimator(
             q, r_u, r_f, r_h, dt, model="wrench", q_adapt=adapt), "wrench")
     z = [c.z[s] for s in sl]
@@ -94,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
         usable &= np.isfinite(c.z_true).all(axis=1)
         for name, changes in variants.items():
             cfg = base.with_changes({"estimator.kalman.r_model": "diagonal", "estimator.kalman.q_adapt_tau_s": 0.0,
-                                     **changes})
+                                     "estimator.kalman.wrench_order": 1, **changes})
             g = run_core(cfg, c)
             err = g[usable] - c.z_true[usable]
             rms = np.sqrt(np.mean(err * err, axis=0))
@@ -105,12 +112,12 @@ def main(argv: list[str] | None = None) -> int:
                                 "changes": {k: np.asarray(v).tolist() for k, v in changes.items()}})
             print(f"{subject} {name}: done", file=sys.stderr, flush=True)
     print("| subject | scheme B | " + " | ".join(f"j{j + 1}" for j in range(7)) +
-          " | mean | NIS windows inside | rest / moving | per-channel inside | autocorr inside |")
-    print("|---|---|" + "---|" * 12)
+          " | mean | NIS windows inside | mean NIS / dof | rest / moving | per-channel inside | autocorr inside |")
+    print("|---|---|" + "---|" * 13)
     for subject, name, rms, chk in rows:
         print(f"| {subject} | {name} | " + " | ".join(f"{x:.4f}" for x in rms) + f" | {rms.mean():.4f} | "
-              f"{chk.nis_inside:.3f} of {chk.n_windows} | {chk.nis_rest:.3f} / {chk.nis_moving:.3f} | "
-              f"{chk.nis_inside_channel:.3f} | {chk.white_inside:.3f} |")
+              f"{chk.nis_inside:.3f} of {chk.n_windows} | {chk.nis_mean_per_dof:.3f} | {chk.nis_rest:.3f} / "
+              f"{chk.nis_moving:.3f} | {chk.nis_inside_channel:.3f} | {chk.white_inside:.3f} |")
     save_to("kalman_heldout", out, a.out)
     return 0
 

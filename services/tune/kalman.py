@@ -266,6 +266,20 @@ def wrench_model(dt: float) -> LinearModel:
                        tuple(np.outer(E[i], E[i]) for i in range(N_WRENCH)))
 
 
+def wrench_rate_model(dt: float) -> LinearModel:
+    """The constant-rate wrench model (``wrench_order = 2``): state [F (18); dF/dt (18)], A = [[I, Δt I],
+    [0, I]], C = [I18 0], one Q basis per axis (:func:`services.estimator.core.rate_process_noise` of a unit
+    spectral density on that axis: q_i [[Δt^3/3, Δt^2/2], [Δt^2/2, Δt]]), R = diag(σ^2) (18)."""
+    from services.estimator.core import rate_process_noise
+
+    n = 2 * N_WRENCH
+    A = np.eye(n)
+    A[:N_WRENCH, N_WRENCH:] = dt * np.eye(N_WRENCH)
+    E = np.eye(N_WRENCH)
+    return LinearModel(A, np.eye(N_WRENCH, n), tuple(rate_process_noise(E[i], dt) for i in range(N_WRENCH)),
+                       tuple(np.outer(E[i], E[i]) for i in range(N_WRENCH)))
+
+
 def model_of(name: str, dt: float) -> LinearModel:
     """The :class:`LinearModel` of ``estimator.kalman.model`` ``name``."""
     if name not in KALMAN_MODELS:
@@ -328,13 +342,20 @@ def segments_of(usable: np.ndarray, min_len: int) -> list[slice]:
 
 
 def check_filter(z_segments: Sequence[np.ndarray], q: np.ndarray, r: np.ndarray, dt: float,
-                 model: str = "paper") -> FilterCheck:
+                 model: str = "paper", order: int = 1) -> FilterCheck:
     """NIS over 1 s windows and innovation whiteness of the steady-state scheme-B filter of ``model``
     (q (7,) paper, (15,) per_cuff; r (15,)); besides the filter's NIS: each channel's own NIS over the
     same windows, the largest cross-correlation of the normalised innovations, and the mean NIS of the
-    quietest and the busiest third of the windows (by the mean |Δz̄| in the window)."""
-    m = model_of(model, dt)
-    Qw, R = dt * np.diag(q), np.diag(r)
+    quietest and the busiest third of the windows (by the mean |Δz̄| in the window). ``order`` 2 (model
+    "wrench" only): the constant-rate wrench model, q (18) the rate derivatives' spectral densities."""
+    if order == 2:
+        if model != "wrench":
+            raise TuningError(f"wrench_order 2 is a wrench model, got model {model!r}")
+        m = wrench_rate_model(dt)
+        Qw, R = m.covariances(np.concatenate([np.asarray(q, dtype=float), np.zeros(N_WRENCH)]))[0], np.diag(r)
+    else:
+        m = model_of(model, dt)
+        Qw, R = dt * np.diag(q), np.diag(r)
     L, P = steady_gain(m.A, m.C, Qw, R)
     S = m.C @ P @ m.C.T + R
     Sinv = np.linalg.inv(S)
@@ -432,6 +453,49 @@ def consistent_q(segments: Sequence[np.ndarray], r: float, dt: float) -> float:
     if excess(hi) >= 0.0:
         return 1e6
     return math.exp(brentq(excess, lo, hi, xtol=1e-6)) * r / dt
+
+
+def _steady_rate(rho: float, dt: float) -> tuple[float, np.ndarray, np.ndarray]:
+    """One axis of the constant-rate model with the rate's spectral density ρ r seen with white noise of
+    variance r (so r = 1 here): (steady prior variance of F, P-_00 / r; the predictor's transfer function
+    from y to the innovation e: numerator, denominator for lfilter). Predictor x-[k+1] = Φ x-[k] + A K y[k],
+    Φ = A (I - K C), e[k] = y[k] - C x-[k] (the filter of :func:`check_filter` and of the estimator)."""
+    from scipy.linalg import solve_discrete_are
+    from scipy.signal import ss2tf
+
+    A = np.array([[1.0, dt], [0.0, 1.0]])
+    C = np.array([[1.0, 0.0]])
+    Q = rho * np.array([[dt ** 3 / 3.0, dt * dt / 2.0], [dt * dt / 2.0, dt]])
+    P = solve_discrete_are(A.T, C.T, Q + 1e-300 * np.eye(2), np.eye(1))
+    K = P @ C.T / (P[0, 0] + 1.0)
+    Phi = A @ (np.eye(2) - K @ C)
+    num, den = ss2tf(Phi, A @ K, -C, np.ones((1, 1)))
+    return float(P[0, 0]), np.asarray(num[0], dtype=float), np.asarray(den, dtype=float)
+
+
+#: bounds of the identified rate spectral density (N^2/s^3, (N·m)^2/s^3) of the constant-rate model
+Q_RATE_FLOOR = 1e-6
+Q_RATE_CEIL = 1e12
+
+
+def consistent_q_rate(segments: Sequence[np.ndarray], r: float, dt: float) -> float:
+    """q_rate of one wrench axis for the constant-rate model (``wrench_order = 2``): the root of the lag-0
+    covariance-matching equation at the filter's own steady gain, mean(e^2) = P-_00(q_rate, r) + r (the
+    same equation as :func:`consistent_q`, Mehra 1970's and ALS's lag 0, for the 2-state model), with r
+    the axis's white part. mean(e^2) falls and P-_00 rises with q_rate: one root, bracketed and solved
+    by Brent's method (deterministic). Bounded to [Q_RATE_FLOOR, Q_RATE_CEIL]."""
+    ys = [np.asarray(y, dtype=float) for y in segments]
+
+    def excess(log_rho: float) -> float:
+        p, num, den = _steady_rate(math.exp(log_rho), dt)
+        e = np.concatenate([lfilter(num, den, y - y[0])[BURN_SAMPLES:] for y in ys])
+        return float(np.mean(e * e) / (r * (p + 1.0)) - 1.0)
+    lo, hi = math.log(Q_RATE_FLOOR / r), math.log(Q_RATE_CEIL / r)
+    if excess(lo) <= 0.0:
+        return Q_RATE_FLOOR
+    if excess(hi) >= 0.0:
+        return Q_RATE_CEIL
+    return math.exp(brentq(excess, lo, hi, xtol=1e-6)) * r
 
 
 def tune_per_cuff(z_segments: Sequence[np.ndarray], dt: float, q0: np.ndarray, r0: np.ndarray) -> KalmanTuning:
@@ -760,10 +824,24 @@ class WrenchTuning:
     #: the innovation-adaptive Q (τ s, lower, upper) the snippet enables and its filter check, or None
     q_adapt: tuple[float, float, float] | None = None
     after_adaptive: FilterCheck | None = None
+    #: ``estimator.kalman.wrench_order``: 1 = random walk (q N^2/s), 2 = constant rate (q = q_wrench_rate,
+    #: N^2/s^3 and (N·m)^2/s^3)
+    order: int = 1
+    #: order 2: the order-1 (random-walk) tuning's q on the same Σ and its filter check, for comparison
+    q_order1: np.ndarray | None = None
+    after_order1: FilterCheck | None = None
 
     def toml(self) -> str:
         def fmt(a: np.ndarray) -> str:
             return "[" + ", ".join(f"{float(x):.6g}" for x in a) + "]"
+        if self.order == 2:
+            return ("[estimator.kalman]\n"
+                    "# identified by `exo tune kalman --model wrench --order 2` (per-axis white-noise ALS of the "
+                    f"wrenches, Odelson et al. 2006; q_rate: lag-0 consistency) from {self.duration_s:.1f} s of data\n"
+                    "model = \"wrench\"\nwrench_order = 2\n"
+                    + "".join(f"q_wrench_rate_{s} = {fmt(self.q[6 * i:6 * i + 6])}\n"
+                              for i, s in enumerate(SENSOR_REACH))
+                    + "".join(f"sensor_noise_{s} = {fmt(self.sigma[i])}\n" for i, s in enumerate(SENSOR_REACH)))
         return ("[estimator.kalman]\n"
                 "# identified by `exo tune kalman --model wrench` (per-axis white-noise ALS of the wrenches, "
                 f"Odelson et al. 2006; q: lag-0 consistency) from {self.duration_s:.1f} s of data\n"
@@ -776,8 +854,8 @@ class WrenchTuning:
 
 
 def tune_wrench(w_segments: Sequence[np.ndarray], jac_segments: Sequence[np.ndarray], dt: float,
-                q0: np.ndarray, sigma0: np.ndarray, q_adapt: tuple[float, float, float] | None = None
-                ) -> WrenchTuning:
+                q0: np.ndarray, sigma0: np.ndarray, q_adapt: tuple[float, float, float] | None = None,
+                order: int = 1) -> WrenchTuning:
     """Identify the wrench model's q (18) and sensor noise Σ_s (3 x 6 std) from contiguous segments of
     the wrenches (N_s, 3, 6) (N, N·m) and the sensor Jacobians (N_s, 3, 6, 7) of the same samples.
 
@@ -787,7 +865,16 @@ def tune_wrench(w_segments: Sequence[np.ndarray], jac_segments: Sequence[np.ndar
     of the lag-0 ALS equation at the filter's own gain (:func:`consistent_q`). ``q0`` (18) /
     ``sigma0`` (3, 6): the current values (the "before" of the report). ``q_adapt`` (τ s, lower,
     upper): also check the filter with the innovation-adaptive Q on that q (the estimator core's own
-    recursion, :func:`check_filter_core`)."""
+    recursion, :func:`check_filter_core`).
+
+    ``order`` 2: the constant-rate model (``wrench_order = 2``): the same σ_i^2, and q_i the spectral
+    density of the axis's rate derivative from the same lag-0 equation for the 2-state model
+    (:func:`consistent_q_rate`); ``q0`` is then the current q_wrench_rate (18). The report also checks
+    the order-1 tuning on the same σ (``after_order1``)."""
+    if order not in (1, 2):
+        raise TuningError(f"wrench_order must be 1 or 2, got {order!r}")
+    if order == 2 and q_adapt is not None:
+        raise TuningError("the adaptive Q is for wrench_order 1 (the random walk); order 2 has a fixed Q")
     w_segments = [np.asarray(w, dtype=float) for w in w_segments]
     for w in w_segments:
         if w.ndim != 3 or w.shape[1:] != (3, 6):
@@ -802,8 +889,12 @@ def tune_wrench(w_segments: Sequence[np.ndarray], jac_segments: Sequence[np.ndar
     q = np.array([consistent_q([z[:, i] for z in flat], float(r[i]), dt) for i in range(N_WRENCH)])
     q0 = np.asarray(q0, dtype=float)
     sigma0 = np.asarray(sigma0, dtype=float)
-    before = check_filter(flat, q0, sigma0.ravel() ** 2, dt, "wrench")
-    after = check_filter(flat, q, r, dt, "wrench")
+    q1, after1 = None, None
+    if order == 2:
+        q1, after1 = q, check_filter(flat, q, r, dt, "wrench")
+        q = np.array([consistent_q_rate([z[:, i] for z in flat], float(r[i]), dt) for i in range(N_WRENCH)])
+    before = check_filter(flat, q0, sigma0.ravel() ** 2, dt, "wrench", order)
+    after = check_filter(flat, q, r, dt, "wrench", order)
     r_mapped = mapped_noise(np.concatenate(jac_segments), np.sqrt(sig2)) if jac_segments else np.full(N_MEAS, np.nan)
     after_adaptive = None
     if q_adapt is not None:
@@ -816,4 +907,5 @@ def tune_wrench(w_segments: Sequence[np.ndarray], jac_segments: Sequence[np.ndar
             raise TuningError("the wrench and Jacobian segments must match")
         after_adaptive = check_filter_core(flat, jac_segments, make, "wrench")
     return WrenchTuning(q, np.sqrt(sig2), r_mapped, before, after, n, len(flat), n * dt, dt, q0, sigma0,
-                        q_adapt=q_adapt, after_adaptive=after_adaptive)
+                        q_adapt=q_adapt, after_adaptive=after_adaptive, order=order, q_order1=q1,
+                        after_order1=after1)

@@ -1,7 +1,7 @@
 """``exo tune``: gains from data.
 
     exo tune kalman REC.mcap [--model paper|per_cuff|wrench] [--r-model diagonal|sensor] [--q-adapt-tau S]
-                    [--ml] [--arm right] [--out FILE.toml] [--json]
+                    [--order 1|2] [--ml] [--arm right] [--out FILE.toml] [--json]
     exo tune hyper [--subjects S1,S2] [--holdout S3] [--out FILE.toml] [--seed N] [--state FILE]
                    [--budget N] [--targets 2,5,7] [--settle S] [--repeats K] [--pd | --no-pd] [--json]
 
@@ -50,6 +50,9 @@ def add_args(p: argparse.ArgumentParser) -> None:
     k.add_argument("--q-adapt-tau", type=float, default=0.0, metavar="S",
                    help="wrench: also check (and write into the snippet) the innovation-adaptive Q with this "
                         "window in s (Mohamed & Schwarz 1999); 0 = fixed Q (default)")
+    k.add_argument("--order", type=int, choices=(1, 2), default=1,
+                   help="wrench: estimator.kalman.wrench_order, 1 = a random walk per wrench axis (q_wrench_*, "
+                        "default), 2 = constant rate per axis (q_wrench_rate_*, a white-noise rate derivative)")
     k.add_argument("--ml", action="store_true",
                    help="per_cuff --r-model sensor: refine Σ_s and q by maximum likelihood of the innovations "
                         "(a diagnostic, slow and biased by the random-walk model: docs/tuning.md)")
@@ -167,13 +170,19 @@ def print_sensor_space(t: SensorTuning | WrenchTuning, injected: np.ndarray | No
         tm.add_row(*row)
     console.print(tm)
     names = WRENCH_CHANNELS if isinstance(t, WrenchTuning) else CHANNELS
-    tq = Table(title=f"scheme B ({t.model}) process noise q, (N·m)^2/s (wrench: N^2/s force axes)")
-    for col in ("channel", "q before", "q tuned"):
+    order2 = isinstance(t, WrenchTuning) and t.order == 2
+    tq = Table(title=(f"scheme B ({t.model}, wrench_order 2) rate-derivative spectral density q_rate, N^2/s^3 force "
+                      "axes, (N·m)^2/s^3 torque axes" if order2 else
+                      f"scheme B ({t.model}) process noise q, (N·m)^2/s (wrench: N^2/s force axes)"))
+    for col in ("channel", "q before", "q tuned", *(("order-1 q, N^2/s",) if order2 else ())):
         tq.add_column(col, justify="right")
     for j, name in enumerate(names):
-        tq.add_row(name, f"{t.q_before[j]:.6g}", f"{t.q[j]:.6g}")
+        extra = (f"{t.q_order1[j]:.6g}",) if order2 and t.q_order1 is not None else ()  # type: ignore[union-attr]
+        tq.add_row(name, f"{t.q_before[j]:.6g}", f"{t.q[j]:.6g}", *extra)
     console.print(tq)
     rows = [("before", t.before), ("after", t.after)]
+    if isinstance(t, WrenchTuning) and t.after_order1 is not None:
+        rows = [("before (order 2)", t.before), ("order 1 tuned, same Σ", t.after_order1), ("after (order 2)", t.after)]
     if isinstance(t, SensorTuning) and t.after_diagonal is not None:
         rows.append(("per_cuff diagonal R, tuned", t.after_diagonal))
     if isinstance(t, WrenchTuning) and t.after_adaptive is not None and t.q_adapt is not None:
@@ -181,11 +190,12 @@ def print_sensor_space(t: SensorTuning | WrenchTuning, injected: np.ndarray | No
     console.print(_check_table(f"filter check ({t.model}) on {t.duration_s:.1f} s ({t.n_segments} segments), "
                                "1 s windows", rows))
     best = rows[-1][1]
+    shape = "a constant rate driven by white noise" if order2 else "a random walk"
     if best.nis_inside < NIS_GOAL:
         console.print(f"NIS inside its 95 % bounds in {best.nis_inside:.0%} of the 1 s windows "
                       f"(goal >= {NIS_GOAL:.0%}); "
                       f"per channel {best.nis_inside_channel:.0%}, rest / moving NIS per dof {best.nis_rest:.2f} / "
-                      f"{best.nis_moving:.2f}: the person's force is not a random walk of one constant q "
+                      f"{best.nis_moving:.2f}: the person's force is not {shape} of one constant q "
                       "(docs/tuning.md)", soft_wrap=True)
 
 
@@ -203,6 +213,10 @@ def sensor_space_dict(t: SensorTuning | WrenchTuning, injected: np.ndarray | Non
     else:
         d["q_adapt"] = None if t.q_adapt is None else list(t.q_adapt)
         d["after_adaptive"] = None if t.after_adaptive is None else t.after_adaptive.__dict__
+        d["wrench_order"] = t.order
+        if t.order == 2:
+            d["q_order1"] = None if t.q_order1 is None else t.q_order1.tolist()
+            d["after_order1"] = None if t.after_order1 is None else t.after_order1.__dict__
     best = d.get("after_adaptive") or d["after"]
     d["model_fits"] = bool(best["nis_inside"] >= NIS_GOAL)
     if injected is not None:
@@ -226,6 +240,10 @@ def run_kalman(args: argparse.Namespace) -> int:
                            "itself; the paper model's r holds the cuffs' disagreement too)")
         if args.q_adapt_tau < 0.0 or (args.q_adapt_tau > 0.0 and args.model != "wrench"):
             raise ExoError(f"--q-adapt-tau {args.q_adapt_tau:g}: a window > 0 s, for --model wrench only")
+        if args.order == 2 and args.model != "wrench":
+            raise ExoError("--order 2 (the constant-rate model) is for --model wrench")
+        if args.order == 2 and args.q_adapt_tau > 0.0:
+            raise ExoError("--q-adapt-tau is for --order 1 (the random walk); --order 2 has a fixed Q")
         c = contributions(args.recording, args.arm)
         cfg = c.cfg
         r0 = np.concatenate([cfg[f"estimator.kalman.r_{s}"] for s in SENSORS])
@@ -235,13 +253,14 @@ def run_kalman(args: argparse.Namespace) -> int:
         elif args.model == "wrench":
             sl = c.slices()
             assert c.wrench is not None and c.jac is not None
-            q0 = np.concatenate([cfg[f"estimator.kalman.q_wrench_{s}"] for s in SENSORS])
+            key = "q_wrench_rate" if args.order == 2 else "q_wrench"
+            q0 = np.concatenate([cfg[f"estimator.kalman.{key}_{s}"] for s in SENSORS])
             sig0 = np.stack([cfg[f"estimator.kalman.sensor_noise_{s}"] for s in SENSORS])
             adapt = None
             if args.q_adapt_tau > 0.0:
                 lo, hi = (float(v) for v in cfg["estimator.kalman.q_adapt_bounds"])
                 adapt = (float(args.q_adapt_tau), lo, hi)
-            t = tune_wrench([c.wrench[s] for s in sl], [c.jac[s] for s in sl], c.dt, q0, sig0, adapt)
+            t = tune_wrench([c.wrench[s] for s in sl], [c.jac[s] for s in sl], c.dt, q0, sig0, adapt, args.order)
         else:
             q0 = np.concatenate([cfg[f"estimator.kalman.q_{s}"] for s in SENSORS])
             if args.r_model == "sensor":

@@ -319,3 +319,76 @@ def test_cli_sensor_options_need_their_model(tmp_path, capsys):
     assert rc == 2 and "--model per_cuff" in err
     rc, _out, err = _run(capsys, str(rec), "--model", "per_cuff", "--q-adapt-tau", "0.5")
     assert rc == 2 and "--model wrench" in err
+
+
+# ------------------------------------------------------------------ the constant-rate wrench model (wrench_order 2)
+#: the synthetic truth: the rate derivative's spectral density per axis (N^2/s^3, (N·m)^2/s^3)
+Q_RATE = np.array([[800.0, 2000.0, 400.0, 2.0, 5.0, 1.0], [1500.0, 600.0, 3000.0, 4.0, 1.5, 8.0],
+                   [300.0, 1000.0, 2500.0, 0.8, 3.0, 6.0]])
+SIGMA_RATE = np.array([[0.1, 0.2, 0.15, 0.01, 0.005, 0.008], [0.3, 0.1, 0.2, 0.02, 0.01, 0.004],
+                       [0.15, 0.15, 0.4, 0.006, 0.012, 0.009]])
+
+
+def _integrated_random_walk(rng: np.random.Generator, n: int, q_rate: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """(n, 3, 6) wrenches: per axis the exact discrete constant-rate model (state [F, dF/dt] driven by
+    N(0, q [[Δt^3/3, Δt^2/2], [Δt^2/2, Δt]])) plus white noise of std ``sigma``."""
+    Q1 = np.array([[DT ** 3 / 3, DT ** 2 / 2], [DT ** 2 / 2, DT]])
+    L = np.linalg.cholesky(Q1)
+    w = rng.standard_normal((n, 2, 18)) * np.sqrt(q_rate.ravel())
+    x = np.zeros((2, 18))
+    out = np.empty((n, 18))
+    for k in range(n):
+        x = np.array([x[0] + DT * x[1], x[1]]) + L @ w[k]
+        out[k] = x[0]
+    return (out + sigma.ravel() * rng.standard_normal((n, 18))).reshape(n, 3, 6)
+
+
+def test_order_2_tuning_recovers_q_rate_and_r_of_a_known_integrated_random_walk():
+    """On the model's own data (an integrated random walk per axis + white noise, 120 s) the tuner
+    recovers σ per axis within 10 % and q_rate within 30 % (this seed: σ 0.98-1.03, q_rate 0.73-1.30;
+    seeds 1-3: σ 0.97-1.03, q_rate 0.83-1.65: the lag-0 equation pins q_rate loosely on an axis whose
+    rate adds little to the innovations against r), the tuned filter's mean NIS is 1 and 97 % of its
+    windows are inside (the random walk's: 13 %); deterministic."""
+    from services.tune.kalman import tune_wrench
+
+    rng = np.random.default_rng(31)
+    n = 12000
+    w = _integrated_random_walk(rng, n, Q_RATE, SIGMA_RATE)
+    jac = _poses_and_jacobians(n)
+    t = tune_wrench([w], [jac], DT, np.full(18, 1000.0), np.full((3, 6), 0.15), order=2)
+    assert t.order == 2 and t.q_order1 is not None and t.after_order1 is not None
+    assert np.all(np.abs(t.sigma / SIGMA_RATE - 1) < 0.1), t.sigma / SIGMA_RATE
+    ratio = t.q.reshape(3, 6) / Q_RATE
+    assert np.all(np.abs(ratio - 1) < 0.3), ratio
+    assert t.after.nis_mean_per_dof == pytest.approx(1.0, abs=0.05)
+    assert t.after.nis_inside >= 0.85  # the right model: 95 % expected, one finite sample
+    assert t.after.nis_inside > t.after_order1.nis_inside  # and better than the random walk on this data
+    snippet = t.toml()
+    assert "wrench_order = 2" in snippet and "q_wrench_rate_handle = [" in snippet and "q_wrench_upper" not in snippet
+    t2 = tune_wrench([w.copy()], [jac], DT, np.full(18, 1000.0), np.full((3, 6), 0.15), order=2)
+    assert t2.toml() == snippet  # deterministic
+
+
+def test_cli_order_2_writes_a_loadable_snippet_and_refuses_other_models(tmp_path, capsys):
+    import tomllib
+
+    from exo_ul8.config import parse_config
+
+    rec = tmp_path / "rec.mcap"
+    _recording(rec, 21.0)
+    out_toml = tmp_path / "w2.toml"
+    rc, out, err = _run(capsys, str(rec), "--model", "wrench", "--order", "2", "--json", "--out", str(out_toml))
+    assert rc == 0, err
+    d = json.loads(out)
+    assert d["wrench_order"] == 2 and d["after_order1"]["n_windows"] > 0 and len(d["q_order1"]) == 18
+    assert np.all(np.abs(np.array(d["sensor_noise_over_injected"]) - 1) < 0.25)
+    cfg = parse_config(tomllib.loads(out_toml.read_text()), str(out_toml)).arm("right")
+    assert cfg["estimator.kalman.model"] == "wrench" and cfg["estimator.kalman.wrench_order"] == 2
+    np.testing.assert_allclose(np.concatenate([cfg[f"estimator.kalman.q_wrench_rate_{s}"] for s in SENSORS]),
+                               d["q"], rtol=1e-5)
+    rc, out, err = _run(capsys, str(rec), "--model", "wrench", "--order", "2")
+    assert rc == 0 and "q_rate" in err and "order 1" in err, err
+    rc, _out, err = _run(capsys, str(rec), "--model", "per_cuff", "--order", "2")
+    assert rc == 2 and "--model wrench" in err
+    rc, _out, err = _run(capsys, str(rec), "--model", "wrench", "--order", "2", "--q-adapt-tau", "0.5")
+    assert rc == 2 and "--order 1" in err
