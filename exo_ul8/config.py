@@ -68,8 +68,9 @@ TABLE_I_NEG = [15.62, 8.90, 11.63, 8.76, 1.42, 1.55, 1.98]
 #: an ATI Mini40-class sensor's resolution order (0.15 N force, 0.05 m x that in torque)
 SENSOR_NOISE_DEFAULT = [0.15, 0.15, 0.15, 0.0075, 0.0075, 0.0075]
 #: default spectral density of the wrench-rate derivative per axis (N^2/s^3, (N·m)^2/s^3) of
-#: ``estimator.kalman.q_wrench_rate_*`` (wrench_order 2): the order of the simulated subjects' tuned values
-#: (docs/tuning.md), torque axes 0.05 m squared x the force axes' as in SENSOR_NOISE_DEFAULT
+#: ``estimator.kalman.q_wrench_rate_*`` (wrench_order 2): within the range the simulated subjects' tunings gave
+#: (force axes 875-1.4e5, torque axes 0.03-5.9: docs/tuning.md), torque = (0.05 m)^2 x force as in
+#: SENSOR_NOISE_DEFAULT
 WRENCH_RATE_Q_DEFAULT = [1000.0, 1000.0, 1000.0, 2.5, 2.5, 2.5]
 
 SPEC: dict[str, Field] = {

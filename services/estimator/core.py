@@ -148,8 +148,9 @@ def sensor_noise_covariance(jacobians: Any, sensor_noise: Any, out: np.ndarray |
 def rate_process_noise(q_rate: Any, dt: float) -> np.ndarray:
     """Per-step process covariance (36, 36) of the constant-rate wrench model, state [F (18); dF/dt (18)]:
     the exact discretisation of a white-noise rate derivative of spectral density q_rate (18,) per axis
-    (N^2/s^3, (N·m)^2/s^3), Q_i = q_i [[Δt^3/3, Δt^2/2], [Δt^2/2, Δt]] per axis (Bar-Shalom, Li &
-    Kirubarajan 2001, eq. 6.2.2-12), no coupling across axes."""
+    (N^2/s^3, (N·m)^2/s^3), Q_i = q_i [[Δt^3/3, Δt^2/2], [Δt^2/2, Δt]] per axis (the continuous white-noise
+    acceleration model, Bar-Shalom, Li & Kirubarajan, Estimation with Applications to Tracking and
+    Navigation, 2001, sec. 6.2.2, applied to the force), no coupling across axes."""
     q = np.asarray(q_rate, dtype=np.float64)
     d = float(dt)
     Q = np.zeros((2 * N_WRENCH, 2 * N_WRENCH))
@@ -414,7 +415,8 @@ class KalmanEstimator:
         self._kf.R = np.diag(self._r)
 
     def _initial_P(self) -> np.ndarray:
-        """Pm[0] of eq. 13: Δt Q, the process noise of one step (order 2: its exact discretisation, rate_process_noise)."""
+        """Pm[0] of eq. 13: Δt Q, the process noise of one step (order 2: its exact discretisation,
+        :func:`rate_process_noise`)."""
         if self._order2:
             return self._kf.Q.copy()
         return self.dt * np.diag(self._q)
