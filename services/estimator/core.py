@@ -573,7 +573,8 @@ class KalmanEstimator:
 
     def reset(self, gamma0: Any | None = None) -> None:
         """Back to eq. 13: Pm[0] = Δt Q and x̂[0] = 0 (or ``gamma0``: the state, (7,) N·m for the paper
-        model, e.g. a scheme-A estimate; (15,) per-cuff contributions for per_cuff)."""
+        model, e.g. a scheme-A estimate; (15,) per-cuff contributions for per_cuff; (18,) wrenches for wrench,
+        also for order 2, whose rates then start at 0, or its whole state (36,))."""
         if self._adapt is not None:
             self._load_adaptive(np.diag(self._P0).copy())
         elif self._sigma is not None:
@@ -595,7 +596,8 @@ class KalmanEstimator:
     # -- state
     @property
     def x(self) -> np.ndarray:
-        """The state x̂, a copy: Γ̂ (7,) N·m (paper), the per-cuff contributions (15,) N·m (per_cuff)."""
+        """The state x̂, a copy: Γ̂ (7,) N·m (paper), the per-cuff contributions (15,) N·m (per_cuff), the
+        wrenches (18,) (wrench), [wrenches (18); their rates (18) per s] (wrench, order 2)."""
         return self._x.copy()
 
     @property

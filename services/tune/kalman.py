@@ -31,6 +31,10 @@ contributions are smooth, not random walks, and the lag >= 1 equations of a rand
 against r to fit a shape the data do not have (r 0.8-1.5x the sensor noise); fixing r at the
 identified sensor noise and matching the variance keeps both where they are physically meaningful.
 
+With ``model="wrench"`` and ``order=2`` (:func:`tune_wrench`; ``estimator.kalman.wrench_order = 2``: state
+[F, dF/dt] per wrench axis, white-noise rate derivative) σ is identified as for order 1 and each axis's
+rate spectral density q_rate from the same lag-0 equation for the 2-state model (:func:`consistent_q_rate`).
+
 Consistency and whiteness of the filter (before = the given/shipped values, after = the tuned
 ones) are measured on the same data with the steady-state filter: the normalised innovation
 squared (NIS) summed over 1 s windows against its two-sided 95 % chi-square bounds, and the
