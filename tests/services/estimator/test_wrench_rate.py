@@ -129,8 +129,8 @@ def test_config_is_validated_naming_the_key():
         ({"estimator.kalman.wrench_order": 0}, "estimator.kalman.wrench_order"),
         ({"estimator.kalman.wrench_order": 2}, "estimator.kalman.wrench_order"),  # paper model
         ({"estimator.kalman.model": "per_cuff", "estimator.kalman.wrench_order": 2}, "estimator.kalman.wrench_order"),
-        ({"estimator.kalman.model": "wrench", "estimator.kalman.wrench_order": 2, "estimator.kalman.q_adapt_tau_s": 0.5},
-         "estimator.kalman.q_adapt_tau_s"),
+        ({"estimator.kalman.model": "wrench", "estimator.kalman.wrench_order": 2,
+          "estimator.kalman.q_adapt_tau_s": 0.5}, "estimator.kalman.q_adapt_tau_s"),
         ({"estimator.kalman.q_wrench_rate_handle": [1.0] * 5}, "estimator.kalman.q_wrench_rate_handle"),
         ({"estimator.kalman.q_wrench_rate_upper": [0.0] * 6}, "estimator.kalman.q_wrench_rate_upper"),
         ({"estimator.kalman.q_wrench_rate_forearm": [1e13] * 6}, "estimator.kalman.q_wrench_rate_forearm"),
