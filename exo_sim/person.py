@@ -51,9 +51,15 @@ Motor variability (seeded; ``sim.variability`` scales all of it, 0 = the determi
 ----------------------------------------------------------------------------------------------
 * **Signal-dependent noise** (Harris C. M., Wolpert D. M., "Signal-dependent noise determines motor
   planning", Nature 394:780-784, 1998): the muscle torque is multiplied by ``1 + sdn * n(t)``, n a
-  unit-variance white noise low-passed at the muscle twitch time constant ``sdn_tau_s`` (~40 ms),
-  per joint: the noise SD grows in proportion to the command. Isometric force CVs of 1-5 % (Jones,
-  Hamilton & Wolpert, J. Neurophysiol. 88:1533, 2002) bound ``sdn``.
+  unit-variance white noise shaped by the muscle twitch, per joint: the noise SD grows in proportion
+  to the command. Isometric force CVs of 1-5 % (Jones, Hamilton & Wolpert, J. Neurophysiol. 88:1533,
+  2002) bound ``sdn``. The twitch is the impulse response of a critically damped second-order system,
+  t / T² e^(-t/T) with contraction time T = ``sdn_tau_s`` (~40 ms; Fuglevand A. J., Winter D. A.,
+  Patla A. E., J. Neurophysiol. 70:2470-2488, 1993, twitch f(t) = P t/T e^(1 - t/T)): two cascaded
+  first-order stages with the same pole, exactly discretised per control period. A muscle's force is
+  smooth; one first-order stage (as before stop 19) is rough at the sample scale (its increments are
+  almost white) and put a white-looking part into the simulated cuff wrenches that no sensor noise
+  fit could tell from the sensor's own (docs/tuning.md, S1's noise recovery).
 * **Physiological tremor** (8-12 Hz; Elble R. J., "Physiologic and essential tremor", Neurology
   36:225, 1986): a narrow-band torque ``a_j sin(phase)``, the phase a random walk around
   ``2 pi tremor_hz`` (bandwidth ~1 Hz); amplitudes of a few hundredths of a N·m at the shoulder and
@@ -445,7 +451,9 @@ class Muscles:
         self.v = subject.variability
         self.rng = rng
         self.scale = float(variability) if rng is not None else 0.0
-        self.noise = np.zeros(N_JOINTS)   #: low-passed unit-variance noise n(t) per joint
+        self.noise = np.zeros(N_JOINTS)   #: twitch-shaped unit-variance noise n(t) per joint
+        self._noise1 = np.zeros(N_JOINTS)  # its first stage (a unit-variance AR(1))
+        self._noise2 = np.zeros(N_JOINTS)  # its second stage (before the scaling to unit variance)
         self.phase = rng.uniform(0.0, 2.0 * math.pi, N_JOINTS) if self.scale > 0 and rng is not None \
             else np.zeros(N_JOINTS)
         self.tremor_amp = self.scale * np.array(self.v.tremor_nm, dtype=float)
@@ -453,11 +461,15 @@ class Muscles:
         self._w = 2.0 * math.pi * self.v.tremor_hz
 
     def advance(self, dt_s: float) -> None:
-        """Draw this control period's motor noise (AR(1) at ``sdn_tau_s``) and tremor phase drift."""
+        """Draw this control period's motor noise (the twitch filter at ``sdn_tau_s``, two first-order
+        stages with pole a = exp(-Δt/T); the second's stationary variance is (1 + a²) / (1 + a)², scaled
+        to 1) and tremor phase drift."""
         if self.scale <= 0.0 or self.rng is None:
             return
         a = math.exp(-dt_s / self.v.sdn_tau_s)
-        self.noise = a * self.noise + math.sqrt(1.0 - a * a) * self.rng.standard_normal(N_JOINTS)
+        self._noise1 = a * self._noise1 + math.sqrt(1.0 - a * a) * self.rng.standard_normal(N_JOINTS)
+        self._noise2 = a * self._noise2 + (1.0 - a) * self._noise1
+        self.noise = self._noise2 * ((1.0 + a) / math.sqrt(1.0 + a * a))
         self._gain = 1.0 + self.scale * self.v.sdn * self.noise
         self.phase = self.phase + math.sqrt(2.0 * math.pi * self.v.tremor_bw_hz * dt_s) * \
             self.rng.standard_normal(N_JOINTS)

@@ -57,6 +57,22 @@ def test_signal_dependent_noise_grows_with_the_command():
     assert abs(np.std(big) / 2.0 - sub.variability.sdn) < 0.3 * sub.variability.sdn
 
 
+def test_motor_noise_is_unit_variance_and_smooth_at_the_sample_scale():
+    """The twitch-shaped noise: unit variance, and its increments correlated from one control period
+    to the next (a smooth force), unlike a first-order stage whose increments are almost white
+    (lag-1 correlation of the increments -0.11 at Δt = 10 ms, T = 40 ms): those put a white-looking
+    part into the cuff wrenches that a sensor-noise fit takes for sensor noise."""
+    m = Muscles(SUBJECTS["S1"], np.random.default_rng(4), 1.0)
+    x = []
+    for _ in range(60000):
+        m.advance(0.01)
+        x.append(m.noise[0])
+    x = np.array(x[500:])
+    assert abs(np.var(x) - 1.0) < 0.1
+    d = np.diff(x)
+    assert np.corrcoef(d[:-1], d[1:])[0, 1] > 0.5
+
+
 def test_tremor_is_in_the_physiological_band():
     for name, sub in SUBJECTS.items():
         m = Muscles(sub, np.random.default_rng(3), 1.0)
