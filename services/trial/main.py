@@ -47,6 +47,9 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--both-arms", action="store_true", help="run the other arm too (idle, in hold)")
     p.add_argument("--out", default="trials", help="directory for trials/<id>/ (default trials)")
     p.add_argument("--id", default=None, help="trial id (default: a timestamp)")
+    p.add_argument("--calibrate-s", type=float, default=ProtocolTiming.calibrate_s,
+                   help="before each block, this long in hold (the loop open) for the sensor-noise calibration of "
+                        "`exo tune kalman` (default %(default)s s; 0 = none)")
     p.add_argument("--familiarize-s", type=float, default=ProtocolTiming.familiarize_s)
     p.add_argument("--rest-s", type=float, default=ProtocolTiming.rest_s)
     p.add_argument("--move-s", type=float, default=ProtocolTiming.move_s)
@@ -84,13 +87,17 @@ def run(args: argparse.Namespace) -> int:
     if args.repeats < 1:
         console.print(f"[red]exo trial:[/] --repeats must be >= 1, got {args.repeats}")
         return 2
+    if not args.calibrate_s >= 0.0:  # (NaN too)
+        console.print(f"[red]exo trial:[/] --calibrate-s must be >= 0 s, got {args.calibrate_s:g}")
+        return 2
     trial_id = args.id or datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
     out_dir = Path(args.out) / trial_id
     out_dir.mkdir(parents=True, exist_ok=True)
     mcap_path = out_dir / "trial.mcap"
     schemes = [s.strip().upper() for s in args.schemes.split(",") if s.strip()]
     subjects = [s.strip().upper() for s in args.subjects.split(",") if s.strip()]
-    timing = ProtocolTiming(familiarize_s=args.familiarize_s, rest_s=args.rest_s, move_s=args.move_s)
+    timing = ProtocolTiming(calibrate_s=args.calibrate_s, familiarize_s=args.familiarize_s, rest_s=args.rest_s,
+                            move_s=args.move_s)
     arms = "both" if args.both_arms else args.arm
     meta = {"trial": trial_id, "arm": args.arm, "schemes": ",".join(schemes), "subjects": ",".join(subjects),
             "targets": str(args.targets), "speed": str(args.speed), "config": config or "<defaults>",

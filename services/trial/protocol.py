@@ -15,6 +15,10 @@ class ProtocolTiming:
     metronome; the headless defaults shorten familiarisation and rest (the simulated person needs
     no learning), configurable up to the paper's values."""
 
+    #: before each block's arming: the person relaxed in the held exoskeleton, the loop open, so the
+    #: sensors' own noise can be identified without the admittance feeding it back (``exo tune kalman``
+    #: uses these samples for the noise when there are enough: docs/tuning.md); 0 = none
+    calibrate_s: float = 5.0
     familiarize_s: float = 6.0
     rest_s: float = 2.0
     move_s: float = 3.0

@@ -211,6 +211,11 @@ class TrialRunner:
         self.hold("take off / put on the exoskeleton")
         self.set_subject(subject, seed)
         self.set_scheme(scheme)
+        if self.timing.calibrate_s > 0:  # sensor calibration: held, loop open (ProtocolTiming.calibrate_s)
+            self.progress(f"{subject} scheme {scheme}: sensor calibration in hold", frac0)
+            t0 = self.now_ns()
+            self.cue("rest", 0, 0, self.timing.calibrate_s, t0, subject, scheme)
+            self.wait_until(t0 + int(self.timing.calibrate_s * 1e9))
         self.arm_reference()
         for k, step in enumerate(steps):
             self.progress(f"{subject} scheme {scheme}: {step.phase} #{step.from_target}->#{step.target}",

@@ -76,6 +76,9 @@ WHITE_LAGS = 12
 WHITE_DEGREE = 4
 #: window of the robust per-channel white-noise fit (s)
 WHITE_WINDOW_S = 2.0
+#: at least this much held calibration (s) before the sensor noise is identified from it instead of the
+#: armed samples (two WHITE_WINDOW_S windows: the median of one window alone is too noisy)
+CALIBRATION_MIN_S = 4.0
 #: lower bound of the identified q ((N·m)^2/s): a joint whose torque the data never excites would
 #: otherwise get q = 0, a filter that never moves
 Q_FLOOR = 1e-3
@@ -834,6 +837,15 @@ class WrenchTuning:
     #: order 2: the order-1 (random-walk) tuning's q on the same Σ and its filter check, for comparison
     q_order1: np.ndarray | None = None
     after_order1: FilterCheck | None = None
+    #: seconds of held calibration samples (the loop open) the sensor noise was identified from; 0 = from
+    #: the armed samples (the recording had fewer than CALIBRATION_MIN_S of them)
+    noise_calibration_s: float = 0.0
+
+    def noise_source(self) -> str:
+        """Where the sensor noise was identified (one phrase for the report and the snippet)."""
+        if self.noise_calibration_s > 0.0:
+            return f"{self.noise_calibration_s:.1f} s of held calibration (the loop open)"
+        return "the armed samples (no held calibration: the admittance may feed the noise back)"
 
     def toml(self) -> str:
         def fmt(a: np.ndarray) -> str:
@@ -842,6 +854,7 @@ class WrenchTuning:
             return ("[estimator.kalman]\n"
                     "# identified by `exo tune kalman --model wrench --order 2` (per-axis white-noise ALS of the "
                     f"wrenches, Odelson et al. 2006; q_rate: lag-0 consistency) from {self.duration_s:.1f} s of data\n"
+                    f"# sensor noise from {self.noise_source()}\n"
                     "model = \"wrench\"\nwrench_order = 2\n"
                     + "".join(f"q_wrench_rate_{s} = {fmt(self.q[6 * i:6 * i + 6])}\n"
                               for i, s in enumerate(SENSOR_REACH))
@@ -849,6 +862,7 @@ class WrenchTuning:
         return ("[estimator.kalman]\n"
                 "# identified by `exo tune kalman --model wrench` (per-axis white-noise ALS of the wrenches, "
                 f"Odelson et al. 2006; q: lag-0 consistency) from {self.duration_s:.1f} s of data\n"
+                f"# sensor noise from {self.noise_source()}\n"
                 "model = \"wrench\"\n"
                 + "".join(f"q_wrench_{s} = {fmt(self.q[6 * i:6 * i + 6])}\n" for i, s in enumerate(SENSOR_REACH))
                 + "".join(f"sensor_noise_{s} = {fmt(self.sigma[i])}\n" for i, s in enumerate(SENSOR_REACH))
@@ -859,7 +873,7 @@ class WrenchTuning:
 
 def tune_wrench(w_segments: Sequence[np.ndarray], jac_segments: Sequence[np.ndarray], dt: float,
                 q0: np.ndarray, sigma0: np.ndarray, q_adapt: tuple[float, float, float] | None = None,
-                order: int = 1) -> WrenchTuning:
+                order: int = 1, noise_segments: Sequence[np.ndarray] | None = None) -> WrenchTuning:
     """Identify the wrench model's q (18) and sensor noise Σ_s (3 x 6 std) from contiguous segments of
     the wrenches (N_s, 3, 6) (N, N·m) and the sensor Jacobians (N_s, 3, 6, 7) of the same samples.
 
@@ -874,7 +888,13 @@ def tune_wrench(w_segments: Sequence[np.ndarray], jac_segments: Sequence[np.ndar
     ``order`` 2: the constant-rate model (``wrench_order = 2``): the same σ_i^2, and q_i the spectral
     density of the axis's rate derivative from the same lag-0 equation for the 2-state model
     (:func:`consistent_q_rate`); ``q0`` is then the current q_wrench_rate (18). The report also checks
-    the order-1 tuning on the same σ (``after_order1``)."""
+    the order-1 tuning on the same σ (``after_order1``).
+
+    ``noise_segments`` (N_s, 3, 6): wrenches recorded with the loop open (the arm held: ``exo trial``'s
+    sensor calibration). With at least CALIBRATION_MIN_S of them σ_i² comes from these, not from the
+    armed segments: in admittance the exoskeleton yields to the noise of one sample, so the next
+    sample's true force carries a copy of it (docs/tuning.md: up to 28 % of σ at a stiff handle), which
+    a white-noise fit that assumes the noise independent of the signal reads as more noise."""
     if order not in (1, 2):
         raise TuningError(f"wrench_order must be 1 or 2, got {order!r}")
     if order == 2 and q_adapt is not None:
@@ -888,7 +908,16 @@ def tune_wrench(w_segments: Sequence[np.ndarray], jac_segments: Sequence[np.ndar
     w_segments = [w for w in w_segments if w.shape[0] >= min_len]
     jac_segments = [np.asarray(j, dtype=float) for j in jac_segments if j.shape[0] >= min_len]
     n = sum(z.shape[0] for z in flat)
-    sig2 = sensor_white_noise(w_segments, dt)
+    calib = [np.asarray(w, dtype=float) for w in (noise_segments or []) if np.asarray(w).shape[0] >= min_len]
+    for w in calib:
+        if w.ndim != 3 or w.shape[1:] != (3, 6) or not np.isfinite(w).all():
+            raise TuningError(f"each calibration segment must be finite wrenches of shape (N, 3, 6), got {w.shape}")
+    calib_s = sum(w.shape[0] for w in calib) * dt
+    if calib_s >= CALIBRATION_MIN_S - 1e-9:
+        sig2 = sensor_white_noise(calib, dt)
+    else:
+        calib_s = 0.0
+        sig2 = sensor_white_noise(w_segments, dt)
     r = sig2.ravel()
     q = np.array([consistent_q([z[:, i] for z in flat], float(r[i]), dt) for i in range(N_WRENCH)])
     q0 = np.asarray(q0, dtype=float)
@@ -912,4 +941,4 @@ def tune_wrench(w_segments: Sequence[np.ndarray], jac_segments: Sequence[np.ndar
         after_adaptive = check_filter_core(flat, jac_segments, make, "wrench")
     return WrenchTuning(q, np.sqrt(sig2), r_mapped, before, after, n, len(flat), n * dt, dt, q0, sigma0,
                         q_adapt=q_adapt, after_adaptive=after_adaptive, order=order, q_order1=q1,
-                        after_order1=after1)
+                        after_order1=after1, noise_calibration_s=calib_s)

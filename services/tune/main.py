@@ -149,7 +149,10 @@ def print_sensor_space(t: SensorTuning | WrenchTuning, injected: np.ndarray | No
                        injected_sigma: np.ndarray | None, console: Console) -> None:
     """The recovered sensor noise per axis, mapped to the 15 contributions, q and the filter checks."""
     sig0 = t.sigma_before if isinstance(t, WrenchTuning) else None
-    ts = Table(title="sensor noise std per axis (N, N·m), identified in sensor space")
+    title = "sensor noise std per axis (N, N·m), identified in sensor space"
+    if isinstance(t, WrenchTuning):
+        title += f", from {t.noise_source()}"
+    ts = Table(title=title)
     for col in ("sensor.axis", *(("before",) if sig0 is not None else ()), "tuned",
                 *(("injected", "tuned/inj") if injected_sigma is not None else ())):
         ts.add_column(col, justify="right")
@@ -212,6 +215,7 @@ def sensor_space_dict(t: SensorTuning | WrenchTuning, injected: np.ndarray | Non
         d["after_diagonal"] = None if t.after_diagonal is None else t.after_diagonal.__dict__
     else:
         d["q_adapt"] = None if t.q_adapt is None else list(t.q_adapt)
+        d["noise_calibration_s"] = t.noise_calibration_s
         d["after_adaptive"] = None if t.after_adaptive is None else t.after_adaptive.__dict__
         d["wrench_order"] = t.order
         if t.order == 2:
@@ -260,7 +264,9 @@ def run_kalman(args: argparse.Namespace) -> int:
             if args.q_adapt_tau > 0.0:
                 lo, hi = (float(v) for v in cfg["estimator.kalman.q_adapt_bounds"])
                 adapt = (float(args.q_adapt_tau), lo, hi)
-            t = tune_wrench([c.wrench[s] for s in sl], [c.jac[s] for s in sl], c.dt, q0, sig0, adapt, args.order)
+            calib = [c.wrench[s] for s in c.calibration_slices()]
+            t = tune_wrench([c.wrench[s] for s in sl], [c.jac[s] for s in sl], c.dt, q0, sig0, adapt, args.order,
+                            noise_segments=calib)
         else:
             q0 = np.concatenate([cfg[f"estimator.kalman.q_{s}"] for s in SENSORS])
             if args.r_model == "sensor":

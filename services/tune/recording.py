@@ -40,6 +40,9 @@ class Contributions:
     injected_sigma: np.ndarray | None = None
     #: the recording's sensor samples (exo_analysis.trial.SensorSeries), for re-running the estimator core
     samples: Any = None
+    #: (N,) the sensor-calibration samples: held (the loop open), unflagged, inside a protocol cue of the
+    #: held calibration (``exo trial``'s ``--calibrate-s``: a "rest" cue while the arm is held), no seq gap
+    calibration: np.ndarray | None = None
 
     def slices(self) -> list[slice]:
         """The contiguous usable runs of at least MIN_SEGMENT_S."""
@@ -47,6 +50,17 @@ class Contributions:
 
     def segments(self) -> list[np.ndarray]:
         return [self.z[s] for s in self.slices()]
+
+    def calibration_slices(self) -> list[slice]:
+        """The contiguous runs of sensor-calibration samples (:attr:`calibration`) of at least
+        MIN_SEGMENT_S: where the sensor noise can be identified with the loop open."""
+        if self.calibration is None:
+            return []
+        return segments_of(self.calibration, int(round(MIN_SEGMENT_S / self.dt)))
+
+    def calibration_s(self) -> float:
+        """Seconds of usable calibration runs (:meth:`calibration_slices`)."""
+        return sum(sl.stop - sl.start for sl in self.calibration_slices()) * self.dt
 
 
 def _recorded_config(trial: Any, arm: str) -> ArmConfig:
@@ -121,6 +135,14 @@ def contributions(path: str | Path, arm: str | None = None) -> Contributions:
     gap[1:] = np.diff(S.seq) != 1
     usable_c = usable.copy()
     usable_c[gap] = False
+    # the held calibration of `exo trial` (ProtocolTiming.calibrate_s): a "rest" cue while held
+    in_rest = np.zeros(n, bool)
+    for ev in getattr(trial, "cues", []):
+        c = ev.cue
+        if c.arm in (arm, "both") and c.phase == "rest" and c.duration_s > 0:
+            in_rest |= (S.t_ns >= c.t_ns) & (S.t_ns < c.t_ns + int(c.duration_s * 1e9))
+    calibration = held & ~flagged & in_rest
+    calibration[gap] = False
     z = np.zeros((n, N_MEAS))
     C = np.zeros((len(SENSORS), 7))
     wrench = np.stack([np.asarray(S.wrench[s], dtype=float) for s in SENSORS], axis=1)  # (N, 3, 6)
@@ -143,4 +165,4 @@ def contributions(path: str | Path, arm: str | None = None) -> Contributions:
         injected = injected_noise(model, S.q[usable], float(cfg["sim.sensor_noise"]))
         sig = injected_sigma(float(cfg["sim.sensor_noise"]))
     return Contributions(arm, z, usable_c, int(held.sum()), int(flagged.sum()), cfg, cfg.dt, injected, z_true,
-                         wrench=wrench, jac=jac, injected_sigma=sig, samples=S)
+                         wrench=wrench, jac=jac, injected_sigma=sig, samples=S, calibration=calibration)

@@ -143,3 +143,16 @@ def test_exo_report_piped_keeps_every_number_of_report_json(trial, tmp_path):
                         str(tmp_path), "--json"], capture_output=True, text=True, timeout=300)
     assert j.returncode == 0, j.stderr
     assert json.loads(j.stdout)["tables"] == report["tables"]
+
+
+def test_every_block_starts_with_a_held_sensor_calibration(trial):
+    """exo trial holds each block for ProtocolTiming.calibrate_s (5 s) under a "rest" cue before arming:
+    the loop open, for exo tune kalman's sensor noise (docs/tuning.md); both blocks' samples are found."""
+    from services.trial.protocol import ProtocolTiming
+    from services.tune.recording import contributions
+
+    c = contributions(trial / "trial.mcap", ARM)
+    runs = c.calibration_slices()
+    assert len(runs) == 2, runs  # schemes A and B
+    for sl in runs:
+        assert (sl.stop - sl.start) * c.dt >= ProtocolTiming.calibrate_s - 0.1, sl

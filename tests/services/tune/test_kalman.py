@@ -392,3 +392,83 @@ def test_cli_order_2_writes_a_loadable_snippet_and_refuses_other_models(tmp_path
     assert rc == 2 and "--model wrench" in err
     rc, _out, err = _run(capsys, str(rec), "--model", "wrench", "--order", "2", "--q-adapt-tau", "0.5")
     assert rc == 2 and "--order 1" in err
+
+
+# ------------------------------------------------------------------ the sensor calibration in hold (loop open)
+def _feedback(noise: np.ndarray, c: float) -> np.ndarray:
+    """The closed loop's copy of the previous sample's noise in the true force: c n[k-1] (0 at k = 0)."""
+    out = np.zeros_like(noise)
+    out[1:] = c * noise[:-1]
+    return out
+
+
+def test_wrench_noise_from_the_held_calibration_is_not_biased_by_the_loop():
+    """In admittance the true force answers the previous sample's noise (c = -0.3 here, the size seen
+    at S1's stiff handle): a fit on the armed samples reads more noise; the held calibration (the loop
+    open) gives the sensor's own, and is used only when there are at least CALIBRATION_MIN_S of it."""
+    from services.tune.kalman import CALIBRATION_MIN_S, tune_wrench
+
+    rng = np.random.default_rng(5)
+    sigma = np.full((3, 6), 0.15)
+    n = 3000
+    noise = sigma[None] * rng.standard_normal((n, 3, 6))
+    armed = _smooth_wrenches(rng, n, np.zeros((3, 6))) + noise + _feedback(noise, -0.3)
+    jac = _poses_and_jacobians(n)
+    held = _smooth_wrenches(np.random.default_rng(6), 600, sigma)  # 6 s held: no feedback
+    loop = tune_wrench([armed], [jac], DT, np.full(18, 100.0), sigma)
+    assert loop.noise_calibration_s == 0.0 and np.all(loop.sigma / sigma > 1.12), loop.sigma / sigma  # biased
+    cal = tune_wrench([armed], [jac], DT, np.full(18, 100.0), sigma, noise_segments=[held])
+    assert cal.noise_calibration_s == pytest.approx(6.0)
+    assert np.all(np.abs(cal.sigma / sigma - 1) < 0.12), cal.sigma / sigma
+    assert "held calibration" in cal.toml() and "armed samples" in loop.toml()
+    short = tune_wrench([armed], [jac], DT, np.full(18, 100.0), sigma,
+                        noise_segments=[held[: int((CALIBRATION_MIN_S - 0.5) / DT)]])
+    assert short.noise_calibration_s == 0.0 and np.array_equal(short.sigma, loop.sigma)  # too little: not used
+    with pytest.raises(TuningError, match="calibration segment"):
+        tune_wrench([armed], [jac], DT, np.full(18, 100.0), sigma, noise_segments=[np.full((600, 3, 6), np.nan)])
+
+
+def test_cli_uses_the_recorded_calibration_hold(tmp_path, capsys):
+    """A recording as `exo trial` writes it: 6 s held under a "rest" cue, then admittance whose loop
+    feeds the noise back; the CLI identifies the noise from the hold and says so; without the cue (a
+    hold that is not the calibration) it falls back to the armed samples."""
+    from exo_ul8.messages import Cue, JointReference
+
+    def write(path, with_cue: bool) -> None:
+        rng = np.random.default_rng(9)
+        q = start_posture("right")
+        n_hold, n = 600, 3000
+        noise = {s: SIG * rng.standard_normal((n, 6)) for s in SENSORS}
+        with TrialWriter(path, transforms=False) as w:
+            if with_cue:
+                cue = Cue(arm="right", seq=1, t_ns=0, trial="t", scheme="B", phase="rest", target=0, from_target=0,
+                          duration_s=n_hold * DT, position=np.zeros(3), subject="S1")
+                w.write_sample(keys.CUE, cue.encode(), 1_000_000_000, 0)
+            for k in range(n):
+                t = k * DT
+                wrench = {}
+                for i, s in enumerate(SENSORS):
+                    smooth = np.array([2.0, -1.0, 3.0, 0.1, 0.05, -0.1]) * np.sin(2 * np.pi * (0.3 + 0.1 * i) * t + i)
+                    fb = -0.3 * noise[s][k - 1] if k > n_hold else 0.0
+                    wrench[s] = smooth + noise[s][k] + fb
+                t_ns = int(t * 1e9)
+                msg = SensorSample(arm="right", seq=k, t_ns=t_ns, q=q, dq=np.zeros(7), wrench=wrench,
+                                   flags={s: 0 for s in SENSORS})
+                w.write_sample(keys.sensors("right"), msg.encode(), 1_000_000_000 + t_ns, t_ns)
+                ref = JointReference(arm="right", seq=k, t_ns=t_ns, scheme="B",
+                                     mode="hold" if k < n_hold else "admittance", q_ref=q, dq_ref=np.zeros(7),
+                                     limited=np.zeros(7, bool))
+                w.write_sample(keys.reference("right"), ref.encode(), 1_000_000_000 + t_ns, t_ns)
+
+    out = {}
+    for with_cue in (True, False):
+        rec = tmp_path / f"cal{int(with_cue)}.mcap"
+        write(rec, with_cue)
+        rc, stdout, err = _run(capsys, str(rec), "--model", "wrench", "--json")
+        assert rc == 0, err
+        out[with_cue] = json.loads(stdout)
+    ratio_cal = np.array(out[True]["sensor_noise_over_injected"])
+    ratio_loop = np.array(out[False]["sensor_noise_over_injected"])
+    assert out[True]["noise_calibration_s"] == pytest.approx(6.0, abs=0.05)
+    assert np.all(np.abs(ratio_cal[:, :3] - 1) < 0.12), ratio_cal  # force axes: the sensor's own noise
+    assert out[False]["noise_calibration_s"] == 0.0 and np.all(ratio_loop[:, :3] > 1.1), ratio_loop
