@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from exo_ul8 import ARMS, N_JOINTS, check_arm
+from exo_ul8 import ARMS, N_JOINTS, SENSORS, check_arm
 from exo_ul8.errors import ConfigError
 
 _D = math.pi / 180.0
@@ -72,6 +72,8 @@ SENSOR_NOISE_DEFAULT = [0.15, 0.15, 0.15, 0.0075, 0.0075, 0.0075]
 #: (force axes 875-1.4e5, torque axes 0.03-5.9: docs/tuning.md), torque = (0.05 m)^2 x force as in
 #: SENSOR_NOISE_DEFAULT
 WRENCH_RATE_Q_DEFAULT = [1000.0, 1000.0, 1000.0, 2.5, 2.5, 2.5]
+#: how the docs of per-sensor keys name each sensor
+_SENSOR_NAME = {"upper": "upper-arm", "forearm": "forearm", "handle": "handle"}
 
 SPEC: dict[str, Field] = {
     "loop.rate_hz": Field("float", 100.0, lo=10.0, hi=5000.0, unit="Hz", doc="control/sample rate"),
@@ -109,15 +111,10 @@ SPEC: dict[str, Field] = {
         "int", 1, lo=1, hi=2,
         doc="wrench model: 1 = a random walk per wrench axis (q_wrench_*), 2 = constant rate per axis, state "
             "[F; dF/dt], white-noise rate derivative of spectral density q_wrench_rate_* (docs/tuning.md)"),
-    "estimator.kalman.q_wrench_rate_upper": Field(
+    **{f"estimator.kalman.q_wrench_rate_{s}": Field(
         "float", WRENCH_RATE_Q_DEFAULT, (6,), 1e-9, 1e12, unit="N^2/s^3 (fx fy fz), (N·m)^2/s^3 (tx ty tz)",
-        doc="wrench_order 2: spectral density of the upper-arm sensor's wrench-rate derivative per axis"),
-    "estimator.kalman.q_wrench_rate_forearm": Field(
-        "float", WRENCH_RATE_Q_DEFAULT, (6,), 1e-9, 1e12, unit="N^2/s^3 (fx fy fz), (N·m)^2/s^3 (tx ty tz)",
-        doc="wrench_order 2: spectral density of the forearm sensor's wrench-rate derivative per axis"),
-    "estimator.kalman.q_wrench_rate_handle": Field(
-        "float", WRENCH_RATE_Q_DEFAULT, (6,), 1e-9, 1e12, unit="N^2/s^3 (fx fy fz), (N·m)^2/s^3 (tx ty tz)",
-        doc="wrench_order 2: spectral density of the handle sensor's wrench-rate derivative per axis"),
+        doc=f"wrench_order 2: spectral density of the {_SENSOR_NAME[s]} sensor's wrench-rate derivative per axis")
+       for s in SENSORS},
     "estimator.kalman.q_adapt_tau_s": Field(
         "float", 0.0, lo=0.0, hi=60.0, unit="s",
         doc="wrench model only: window of the innovation-adaptive process noise (Mohamed & Schwarz 1999: "

@@ -301,9 +301,6 @@ def _hits_per_seed(seeds: list[int], evals: list[Evaluation]) -> list[dict]:
 def _config_fingerprint(cfg: ArmConfig) -> str:
     """sha256 of the config the closed loop runs with (every key): a state file of a run with another
     config (limits, soft margin, the subjects' simulation, ...) is refused, not silently reused."""
-    import hashlib
-    import json
-
     return hashlib.sha256(json.dumps(cfg.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
 
 

@@ -850,21 +850,14 @@ class WrenchTuning:
     def toml(self) -> str:
         def fmt(a: np.ndarray) -> str:
             return "[" + ", ".join(f"{float(x):.6g}" for x in a) + "]"
-        if self.order == 2:
-            return ("[estimator.kalman]\n"
-                    "# identified by `exo tune kalman --model wrench --order 2` (per-axis white-noise ALS of the "
-                    f"wrenches, Odelson et al. 2006; q_rate: lag-0 consistency) from {self.duration_s:.1f} s of data\n"
-                    f"# sensor noise from {self.noise_source()}\n"
-                    "model = \"wrench\"\nwrench_order = 2\n"
-                    + "".join(f"q_wrench_rate_{s} = {fmt(self.q[6 * i:6 * i + 6])}\n"
-                              for i, s in enumerate(SENSOR_REACH))
-                    + "".join(f"sensor_noise_{s} = {fmt(self.sigma[i])}\n" for i, s in enumerate(SENSOR_REACH)))
+        rate = self.order == 2
+        key, flag, what = ("q_wrench_rate", " --order 2", "q_rate") if rate else ("q_wrench", "", "q")
         return ("[estimator.kalman]\n"
-                "# identified by `exo tune kalman --model wrench` (per-axis white-noise ALS of the wrenches, "
-                f"Odelson et al. 2006; q: lag-0 consistency) from {self.duration_s:.1f} s of data\n"
+                f"# identified by `exo tune kalman --model wrench{flag}` (per-axis white-noise ALS of the wrenches, "
+                f"Odelson et al. 2006; {what}: lag-0 consistency) from {self.duration_s:.1f} s of data\n"
                 f"# sensor noise from {self.noise_source()}\n"
-                "model = \"wrench\"\n"
-                + "".join(f"q_wrench_{s} = {fmt(self.q[6 * i:6 * i + 6])}\n" for i, s in enumerate(SENSOR_REACH))
+                "model = \"wrench\"\n" + ("wrench_order = 2\n" if rate else "")
+                + "".join(f"{key}_{s} = {fmt(self.q[6 * i:6 * i + 6])}\n" for i, s in enumerate(SENSOR_REACH))
                 + "".join(f"sensor_noise_{s} = {fmt(self.sigma[i])}\n" for i, s in enumerate(SENSOR_REACH))
                 + ("" if self.q_adapt is None else
                    f"q_adapt_tau_s = {self.q_adapt[0]:g}\n"
