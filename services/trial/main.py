@@ -20,7 +20,7 @@ from exo_runtime.launcher import LAYOUTS, LocalStack, can_trial_services, defaul
 from exo_runtime.session import add_config_identity_arg, add_zenoh_args, open_config_session, open_session, zenoh_config
 from exo_ul8.config import load_config
 from exo_ul8.errors import ExoError
-from services.trial.protocol import ProtocolTiming
+from services.trial.protocol import MAX_CALIBRATE_S, ProtocolTiming
 from services.trial.runner import REQUIRED, TrialError, TrialRunner
 
 #: the layout exo trial starts: composed-all, the whole local stack in one process (sensor_io's put runs the
@@ -87,8 +87,9 @@ def run(args: argparse.Namespace) -> int:
     if args.repeats < 1:
         console.print(f"[red]exo trial:[/] --repeats must be >= 1, got {args.repeats}")
         return 2
-    if not args.calibrate_s >= 0.0:  # (NaN too)
-        console.print(f"[red]exo trial:[/] --calibrate-s must be >= 0 s, got {args.calibrate_s:g}")
+    if not 0.0 <= args.calibrate_s <= MAX_CALIBRATE_S:  # (NaN too)
+        console.print(f"[red]exo trial:[/] --calibrate-s must be within [0, {MAX_CALIBRATE_S:g}] s, "
+                      f"got {args.calibrate_s:g}")
         return 2
     trial_id = args.id or datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
     out_dir = Path(args.out) / trial_id

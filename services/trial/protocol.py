@@ -8,6 +8,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+#: the longest held sensor calibration ``exo trial --calibrate-s`` accepts (s): the paper's rest is 1 min
+MAX_CALIBRATE_S = 600.0
+
 
 @dataclass(frozen=True)
 class ProtocolTiming:

@@ -136,11 +136,15 @@ def contributions(path: str | Path, arm: str | None = None) -> Contributions:
     usable_c = usable.copy()
     usable_c[gap] = False
     # the held calibration of `exo trial` (ProtocolTiming.calibrate_s): a "rest" cue while held
+    # (in float ns: a valid cue may carry any t_ns and a huge duration; the sample period is far coarser
+    # than float64's resolution at these magnitudes)
     in_rest = np.zeros(n, bool)
+    t_f = S.t_ns.astype(np.float64)
     for ev in getattr(trial, "cues", []):
         c = ev.cue
         if c.arm in (arm, "both") and c.phase == "rest" and c.duration_s > 0:
-            in_rest |= (S.t_ns >= c.t_ns) & (S.t_ns < c.t_ns + int(c.duration_s * 1e9))
+            t0 = float(c.t_ns)
+            in_rest |= (t_f >= t0) & (t_f < t0 + c.duration_s * 1e9)
     calibration = held & ~flagged & in_rest
     calibration[gap] = False
     z = np.zeros((n, N_MEAS))

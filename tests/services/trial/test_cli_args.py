@@ -8,8 +8,8 @@ import pytest
 from exo_runtime.cli import main as exo_main
 
 
-@pytest.mark.parametrize("value", ["-1", "nan"])
-def test_a_negative_calibration_hold_is_refused(value, tmp_path, capsys):
+@pytest.mark.parametrize("value", ["-1", "nan", "inf", "1e300", "601"])
+def test_a_calibration_hold_outside_its_range_is_refused(value, tmp_path, capsys):
     rc = exo_main(["trial", "--calibrate-s", value, "--out", str(tmp_path), "--id", "x", "--no-view"])
     err = capsys.readouterr().err
     assert rc == 2 and "--calibrate-s" in err, err

@@ -440,6 +440,10 @@ def test_cli_uses_the_recorded_calibration_hold(tmp_path, capsys):
         n_hold, n = 600, 3000
         noise = {s: SIG * rng.standard_normal((n, 6)) for s in SENSORS}
         with TrialWriter(path, transforms=False) as w:
+            # a valid cue far ahead of the samples' clock with a huge duration: it marks no sample, breaks nothing
+            far = Cue(arm="right", seq=10, t_ns=2**62, trial="t", scheme="B", phase="rest", target=0,
+                      from_target=0, duration_s=1e300, position=np.zeros(3), subject="S1")
+            w.write_sample(keys.CUE, far.encode(), 1_000_000_000, 0)
             if with_cue:
                 cue = Cue(arm="right", seq=1, t_ns=0, trial="t", scheme="B", phase="rest", target=0, from_target=0,
                           duration_s=n_hold * DT, position=np.zeros(3), subject="S1")
