@@ -117,3 +117,26 @@ def test_zones_that_would_meet_are_refused_naming_the_key():
     # j6's range is 40 deg: a 20 deg margin on both ends leaves nothing free
     with pytest.raises(ConfigError, match=r"reference.soft_limit_margin.*j6"):
         BASE.with_changes({"reference.soft_limit_margin": [0.1] * 5 + [math.radians(20.0), 0.1]})
+
+
+def test_a_live_margin_at_its_bound_while_deep_in_the_zone_stays_inside_every_hard_limit():
+    """The margin raised live to its bound (20° where the range allows it) while joints run toward
+    their upper limits from 8° away: the sudden slowing is bounded by the limiter's acceleration
+    limit, no reference leaves the range, and the joints crawl toward it, short of it."""
+    cfg0 = BASE.with_changes({"reference.scheme": "B", "reference.soft_limit_margin": [0.0] * 7})
+    margin = np.where(HI - LO > math.radians(41.0), math.radians(20.0), 0.3 * (HI - LO))  # at / near the bound
+    cfg1 = BASE.with_changes({"reference.scheme": "B", "reference.soft_limit_margin": margin.tolist()})
+    gen = ReferenceGenerator(cfg0)
+    gen.arm(HI - math.radians(8.0))
+    dv = cfg1["limits.ddq_max"] * cfg1.dt
+    prev = np.zeros(7)
+    for k in range(300):
+        if k == 3:
+            gen.apply_config(cfg1)  # live, the joints a few degrees from q_max and moving toward it
+        q, dq, lim, _ = gen.step(np.full(7, 0.4), HI)
+        assert np.all(q <= HI) and np.all(q + dq * cfg1.dt <= HI + 1e-12), k
+        assert np.all(np.abs(dq - prev) <= dv + 1e-9), k  # no jerk from the change
+        assert np.all(np.abs(dq) <= cfg1["limits.dq_max"]), k
+        prev = dq
+    free = cfg1["reference.first_order.gain"] * 0.4  # the admittance's speed without the zone (rad/s)
+    assert np.all(q < HI) and np.all(np.abs(dq) < 0.2 * free)  # short of the limit, crawling toward it
