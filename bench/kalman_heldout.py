@@ -38,6 +38,7 @@ from services.estimator.core import (  # noqa: E402
     Estimator,
     KalmanEstimator,
     kalman_args,
+    kalman_imm,
     kalman_q_adapt,
     kalman_sensor_noise,
     kalman_wrench_order,
@@ -63,9 +64,13 @@ def nis_check(cfg, c) -> K.FilterCheck:
     sl = c.slices()
     sig = kalman_sensor_noise(cfg)
     adapt = kalman_q_adapt(cfg)
+    imm = kalman_imm(cfg)
     if model == "wrench":
         w = [c.wrench[s].reshape(-1, 18) for s in sl]
         r = np.concatenate([r_u, r_f, r_h])
+        if imm is not None:  # the IMM bank: the mixture's innovation and covariance, on the core
+            return K.check_filter_core(w, [c.jac[s] for s in sl], lambda: KalmanEstimator(
+                q, r_u, r_f, r_h, dt, model="wrench", imm=imm), "wrench")
         if adapt is None:  # fixed Q: the steady-state filter (order 2: the constant-rate model)
             return K.check_filter(w, q, r, dt, "wrench", kalman_wrench_order(cfg))
         return K.check_filter_core(w, [c.jac[s] for s in sl], lambda: KalmanEstimator(
@@ -101,7 +106,8 @@ def main(argv: list[str] | None = None) -> int:
         usable &= np.isfinite(c.z_true).all(axis=1)
         for name, changes in variants.items():
             cfg = base.with_changes({"estimator.kalman.r_model": "diagonal", "estimator.kalman.q_adapt_tau_s": 0.0,
-                                     "estimator.kalman.wrench_order": 1, **changes})
+                                     "estimator.kalman.wrench_order": 1, "estimator.kalman.imm_modes": 0,
+                                     **changes})
             g = run_core(cfg, c)
             err = g[usable] - c.z_true[usable]
             rms = np.sqrt(np.mean(err * err, axis=0))

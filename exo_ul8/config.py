@@ -59,6 +59,8 @@ DRIVE_DQ_MAX = (3.0, 3.0, 3.0, 3.0, 4.0, 4.0, 4.0)
 DRIVE_DDQ_MAX = (20.0, 20.0, 20.0, 25.0, 30.0, 30.0, 30.0)
 _Q_MIN = tuple(d * _D for d in Q_MIN_DEG)
 _Q_MAX = tuple(d * _D for d in Q_MAX_DEG)
+#: the most modes an IMM bank may have (``estimator.kalman.imm_modes``)
+IMM_MODES_MAX = 16
 #: the longest stale window (s) ``watchdog.stale_cycles`` may give at ``loop.rate_hz`` (docs/safety.md)
 MAX_STALE_WINDOW_S = 0.1
 # Table I (N·m): positive rotation = second column, negative rotation = third column.
@@ -122,6 +124,17 @@ SPEC: dict[str, Field] = {
     "estimator.kalman.q_adapt_bounds": Field(
         "float", [0.1, 10.0], (2,), 1e-3, 1e3,
         doc="the adaptive Q stays within [lower, upper] x q_wrench_* (lower <= 1 <= upper)"),
+    "estimator.kalman.imm_modes": Field(
+        "int", 0, lo=0, hi=IMM_MODES_MAX,
+        doc="wrench model, order 1: the number of modes of the interacting-multiple-model bank (Blom & "
+            "Bar-Shalom 1988; docs/tuning.md): random walks whose q_wrench_* is scaled by imm_q_range, one "
+            "Markov mode shared by the 18 axes; 0 = off (one fixed Q); 1 is refused"),
+    "estimator.kalman.imm_q_range": Field(
+        "float", [0.01, 10.0], (2,), 1e-4, 1e4,
+        doc="the IMM bank's factors on q_wrench_*: imm_modes values geometrically from lower to upper"),
+    "estimator.kalman.imm_p_stay": Field(
+        "float", 0.97, lo=0.5, hi=0.9999,
+        doc="the IMM bank: probability per step that the mode stays (else any other mode, equally likely)"),
     "estimator.kalman.r_model": Field(
         "str", "diagonal", choices=("diagonal", "sensor"),
         doc="scheme B measurement noise: diagonal (the constant r_upper/r_forearm/r_handle) or sensor (per_cuff "
@@ -383,6 +396,24 @@ def _cross_check(values: dict[str, Any], arm: str) -> None:
             raise ConfigError(
                 f"config key 'estimator.kalman.q_adapt_tau_s' (arm {arm}): the adaptive Q is for "
                 "estimator.kalman.wrench_order = 1 (the random walk); wrench_order 2 has a fixed Q")
+    imm_modes = values["estimator.kalman.imm_modes"]
+    if imm_modes == 1:
+        raise ConfigError(f"config key 'estimator.kalman.imm_modes' (arm {arm}): 1 mode is the fixed-Q filter; "
+                          "use 0 (off) or 2 or more")
+    lo_m, hi_m = values["estimator.kalman.imm_q_range"]
+    if not lo_m < hi_m:
+        raise ConfigError(f"config key 'estimator.kalman.imm_q_range' (arm {arm}): need lower < upper, "
+                          f"got [{lo_m:g}, {hi_m:g}]")
+    if imm_modes:
+        if values["estimator.kalman.model"] != "wrench" or values["estimator.kalman.wrench_order"] != 1:
+            raise ConfigError(
+                f"config key 'estimator.kalman.imm_modes' (arm {arm}): the IMM bank is of the wrench model's random "
+                f"walks (model 'wrench', wrench_order 1), got model {values['estimator.kalman.model']!r}, "
+                f"wrench_order {values['estimator.kalman.wrench_order']}")
+        if values["estimator.kalman.q_adapt_tau_s"] > 0.0:
+            raise ConfigError(
+                f"config key 'estimator.kalman.imm_modes' (arm {arm}): the IMM bank and the adaptive Q "
+                "(estimator.kalman.q_adapt_tau_s > 0) are two answers to one problem: choose one")
     if values["estimator.kalman.r_model"] == "sensor" and values["estimator.kalman.model"] != "per_cuff":
         raise ConfigError(
             f"config key 'estimator.kalman.r_model' (arm {arm}): 'sensor' needs estimator.kalman.model = "

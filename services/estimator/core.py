@@ -42,6 +42,7 @@ from exo_ul8 import N_JOINTS, SENSORS
 from exo_ul8.errors import ConfigError, SafetyError
 from exo_ul8.messages import SCHEMES, SensorSample, TorqueEstimate
 from exo_ul8.model import SENSOR_REACH
+from services.estimator.imm import WrenchIMM, check_imm
 
 log = logging.getLogger(__name__)
 
@@ -289,6 +290,9 @@ class KalmanEstimator:
     2 x 2 filters (every matrix of the recursion is block-diagonal per axis: exact zeros elsewhere),
     run as one 36-state filterpy recursion and one precomputed-gain product per step, M[k] =
     [(I - K H) F, K]. Same eq. 13-17 otherwise (Pm[0] = the per-step Q, x̂[0] = 0, Joseph form).
+    ``imm`` (modes, lower, upper, p_stay) with the wrench model, order 1: the interacting-multiple-model
+    bank of :class:`services.estimator.imm.WrenchIMM` (random walks whose q is scaled by a geometric
+    series from lower to upper, one Markov mode shared by the 18 axes; each mode's step is eq. 14-17).
 
     Units: ``q`` process noise intensity (N·m)^2/s ((7,) paper, (15,) per_cuff; wrench N^2/s and
     (N·m)^2/s, order 2 N^2/s^3 and (N·m)^2/s^3), ``r_*`` measurement variances (N·m)^2, ``dt`` s.
@@ -311,7 +315,7 @@ class KalmanEstimator:
     def __init__(self, q: Any, r_upper: Any, r_forearm: Any, r_handle: Any, dt: float, *,
                  model: str = "paper", rtol: float = 1e-15, max_schedule: int = 500,
                  sensor_noise: Any | None = None, q_adapt: tuple[float, float, float] | None = None,
-                 wrench_order: int = 1):
+                 wrench_order: int = 1, imm: tuple[int, float, float, float] | None = None):
         if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0.0):
             raise ConfigError(f"loop.rate_hz: the time step must be a finite number > 0 s, got {dt!r}")
         if not (0.0 < rtol < 1e-3) or max_schedule < 1:
@@ -326,6 +330,15 @@ class KalmanEstimator:
         if wrench_order == 2 and q_adapt is not None:
             raise ConfigError("estimator.kalman.q_adapt_tau_s: the adaptive Q is for estimator.kalman.wrench_order = 1 "
                               "(the random walk); the constant-rate model's Q is fixed")
+        if imm is not None:
+            if model != "wrench" or wrench_order != 1:
+                raise ConfigError(f"estimator.kalman.imm_modes: the IMM bank is of the wrench model's random walks "
+                                  f"(model 'wrench', wrench_order 1), got model {model!r}, "
+                                  f"wrench_order {wrench_order!r}")
+            if q_adapt is not None:
+                raise ConfigError("estimator.kalman.imm_modes: the IMM bank and the adaptive Q "
+                                  "(estimator.kalman.q_adapt_tau_s > 0) are two answers to one problem: choose one")
+            imm = check_imm(*imm[:1], imm[1:3], imm[3])
         self.model: str = model
         #: wrench model: 1 = a random walk per wrench axis, 2 = constant rate per axis, state [F (18); dF/dt (18)]
         self.wrench_order: int = int(wrench_order)
@@ -368,7 +381,12 @@ class KalmanEstimator:
             self._set_adapt(q_adapt)
         self._P0 = self._initial_P()
         self._initial: _Schedule | None = None
-        if self._adapt is not None:
+        #: the IMM bank (wrench model, order 1) or None
+        self._imm: WrenchIMM | None = None
+        if imm is not None:
+            self._imm = WrenchIMM(self._q, self._r, self.dt, imm[0], imm[1:3], imm[3])
+            self._load_imm()
+        elif self._adapt is not None:
             self._load_adaptive(np.diag(self._P0).copy())
         elif self._sigma is None:
             self._initial = self._schedule_from(self._P0)  # reused by reset() while the noise model holds
@@ -463,6 +481,32 @@ class KalmanEstimator:
         self._Sk = self._cbar.copy()
         self._Kk = np.zeros(N_WRENCH)
 
+    def _load_imm(self) -> None:
+        """IMM: no precomputed schedule (the mode probabilities follow the data)."""
+        self._load_time_varying(self._P0)
+
+    @property
+    def imm(self) -> tuple[int, float, float, float] | None:
+        """(modes, lower, upper, p_stay) of the IMM bank, None without one."""
+        b = self._imm
+        return None if b is None else (b.modes, b.q_range[0], b.q_range[1], b.p_stay)
+
+    @property
+    def imm_bank(self) -> WrenchIMM | None:
+        """The IMM bank itself (mode probabilities :attr:`WrenchIMM.mu`, log-likelihood of the last step),
+        None without one."""
+        return self._imm
+
+    def _imm_step(self, jacobians: Any) -> np.ndarray:
+        """One IMM cycle on this sample's wrenches, then Γ̂ = Σ_s J_s^T x̂_s."""
+        if jacobians is None:
+            raise ValueError("estimator.kalman.model = 'wrench': the step needs the sample's sensor Jacobians")
+        bank = self._imm
+        assert bank is not None
+        self._x[:] = bank.step(self._c.ravel())
+        self._k += 1
+        return self._wrench_output(jacobians)
+
     @property
     def q_adapt(self) -> tuple[float, float, float] | None:
         """(τ s, lower, upper factor) of the innovation-adaptive Q, None when Q is fixed."""
@@ -475,6 +519,8 @@ class KalmanEstimator:
     def q_current(self) -> np.ndarray:
         """The process-noise intensity of the next step ((N·m)^2/s or N^2/s), a copy: the configured q,
         or the adapted one."""
+        if self._imm is not None:
+            return self._imm.q_current
         return self._q.copy() if self._adapt is None else self._qk.copy()
 
     def _adaptive_step(self, jacobians: Any) -> np.ndarray:
@@ -564,7 +610,12 @@ class KalmanEstimator:
         self._set_sigma(sensor_noise)
         self._P0 = self._initial_P()
         self._initial = None  # recomputed on the next reset()
-        if self._adapt is not None:
+        if self._imm is not None:
+            self._imm.set_noise(self._q, self._r, self.dt)
+            k = self._k
+            self._load_imm()
+            self._k = k
+        elif self._adapt is not None:
             self._load_adaptive(np.diag(P_now).copy())
         elif self._sigma is None:
             self._load(self._schedule_from(P_now))
@@ -575,7 +626,10 @@ class KalmanEstimator:
         """Back to eq. 13: Pm[0] = Δt Q and x̂[0] = 0 (or ``gamma0``: the state, (7,) N·m for the paper
         model, e.g. a scheme-A estimate; (15,) per-cuff contributions for per_cuff; (18,) wrenches for wrench,
         also for order 2, whose rates then start at 0, or its whole state (36,))."""
-        if self._adapt is not None:
+        if self._imm is not None:
+            self._load_imm()
+            self._imm.reset(None if gamma0 is None else _vector("gamma0", gamma0, self._nx))
+        elif self._adapt is not None:
             self._load_adaptive(np.diag(self._P0).copy())
         elif self._sigma is not None:
             self._load_time_varying(self._P0)
@@ -610,6 +664,8 @@ class KalmanEstimator:
         """Posterior covariance Pm (n, n) in (N·m)^2 after the last step (at load: Δt Q after a reset,
         the carried-over posterior after :meth:`set_noise`). A copy."""
         k = self._k
+        if self._imm is not None:
+            return self._imm.P if k else self._P_load.copy()
         if k == 0:
             return self._P_load.copy()
         if self._adapt is not None:
@@ -625,6 +681,8 @@ class KalmanEstimator:
         """Kalman gain (n, 15) used by the last step (of the next step before the first; r_model sensor:
         zeros before the first step, R_k being unknown until the pose is)."""
         k = self._k
+        if self._imm is not None:  # no single gain: the mode-probability-weighted one
+            return np.diag(self._imm.K)
         if self._adapt is not None:
             return np.diag(self._Kk)
         if self._sigma is not None:
@@ -690,14 +748,19 @@ class KalmanEstimator:
     @property
     def innovation(self) -> np.ndarray:
         """r_model sensor / adaptive Q: the innovation z - x̂⁻ of the last step ((15,) N·m, or the (18,)
-        wrench axes), a copy."""
+        wrench axes), a copy; IMM: z - ẑ of the mixture's prediction."""
+        if self._imm is not None:
+            return self._imm.innovation
         if self._adapt is not None:
             return self._ek.copy()
         return self._kf.y[:, 0].copy()
 
     @property
     def innovation_cov(self) -> np.ndarray:
-        """r_model sensor / adaptive Q: its covariance S = P⁻ + R_k of the last step, a copy."""
+        """r_model sensor / adaptive Q: its covariance S = P⁻ + R_k of the last step, a copy; IMM: the
+        mixture's (18, 18), :attr:`WrenchIMM.innovation_cov`."""
+        if self._imm is not None:
+            return self._imm.innovation_cov
         if self._adapt is not None:
             return np.diag(self._Sk)
         return np.array(self._kf.S, dtype=np.float64)
@@ -736,6 +799,8 @@ class KalmanEstimator:
         :attr:`input_buffer`. Returns Γ̂[k] (7,), a new array."""
         if self._sigma is not None:
             return self._sensor_step(jacobians)
+        if self._imm is not None:
+            return self._imm_step(jacobians)
         if self._adapt is not None:
             return self._adaptive_step(jacobians)
         if self.model == "wrench" and jacobians is None:
@@ -845,11 +910,21 @@ def kalman_q_adapt(cfg: Any) -> tuple[float, float, float] | None:
     return (tau, lo, hi)
 
 
+def kalman_imm(cfg: Any) -> tuple[int, float, float, float] | None:
+    """(modes, lower, upper, p_stay) of ``estimator.kalman.imm_modes`` / ``imm_q_range`` / ``imm_p_stay``, None
+    when imm_modes = 0 (no IMM bank)."""
+    modes = int(cfg["estimator.kalman.imm_modes"])
+    if modes == 0:
+        return None
+    lo, hi = (float(v) for v in cfg["estimator.kalman.imm_q_range"])
+    return (modes, lo, hi, float(cfg["estimator.kalman.imm_p_stay"]))
+
+
 def kalman_from_config(cfg: Any) -> KalmanEstimator:
     """Scheme B's filter of the config's ``estimator.kalman.*`` (model and noise), from eq. 13."""
     model, args = kalman_args(cfg)
     return KalmanEstimator(*args, model=model, sensor_noise=kalman_sensor_noise(cfg), q_adapt=kalman_q_adapt(cfg),
-                           wrench_order=kalman_wrench_order(cfg))
+                           wrench_order=kalman_wrench_order(cfg), imm=kalman_imm(cfg))
 
 
 class Estimator:
@@ -900,7 +975,7 @@ class Estimator:
         sig = kalman_sensor_noise(cfg)
         r_model = cfg["estimator.kalman.r_model"]
         if model != self.kalman.model or r_model != self.kalman.r_model or \
-                kalman_q_adapt(cfg) != self.kalman.q_adapt or \
+                kalman_q_adapt(cfg) != self.kalman.q_adapt or kalman_imm(cfg) != self.kalman.imm or \
                 kalman_wrench_order(cfg) != self.kalman.wrench_order:  # another model: a new filter from eq. 13
             log.info("%s arm: scheme B model %s/%s -> %s/%s (filter reset)", self.arm, self.kalman.model,
                      self.kalman.r_model, model, r_model)

@@ -53,6 +53,7 @@ from scipy.optimize import brentq
 from scipy.signal import lfilter
 from scipy.special import gammainc, gammaincinv
 
+from exo_ul8.config import IMM_MODES_MAX
 from exo_ul8.errors import ExoError
 from services.estimator.core import H_MEAS, KALMAN_MODELS, N_MEAS, N_WRENCH, SENSOR_REACH
 from services.tune.als import ALSResult, LinearModel, als, innovations, steady_gain
@@ -840,6 +841,12 @@ class WrenchTuning:
     #: seconds of held calibration samples (the loop open) the sensor noise was identified from; 0 = from
     #: the armed samples (the recording had fewer than CALIBRATION_MIN_S of them)
     noise_calibration_s: float = 0.0
+    #: the IMM bank (modes, lower, upper, p_stay) the snippet enables, chosen by covariance matching
+    #: (:func:`select_imm`), and its filter check, or None; every candidate's (lower, upper, p_stay,
+    #: mean NIS / dof, log-likelihood nats)
+    imm: tuple[int, float, float, float] | None = None
+    after_imm: FilterCheck | None = None
+    imm_candidates: tuple[tuple[float, float, float, float, float], ...] = ()
 
     def noise_source(self) -> str:
         """Where the sensor noise was identified (one phrase for the report and the snippet)."""
@@ -861,12 +868,66 @@ class WrenchTuning:
                 + "".join(f"sensor_noise_{s} = {fmt(self.sigma[i])}\n" for i, s in enumerate(SENSOR_REACH))
                 + ("" if self.q_adapt is None else
                    f"q_adapt_tau_s = {self.q_adapt[0]:g}\n"
-                   f"q_adapt_bounds = [{self.q_adapt[1]:g}, {self.q_adapt[2]:g}]\n"))
+                   f"q_adapt_bounds = [{self.q_adapt[1]:g}, {self.q_adapt[2]:g}]\n")
+                + ("" if self.imm is None else
+                   "# the IMM bank (Blom & Bar-Shalom 1988): q range and p_stay whose mean NIS / dof is nearest 1\n"
+                   f"imm_modes = {self.imm[0]}\n"
+                   f"imm_q_range = [{self.imm[1]:g}, {self.imm[2]:g}]\n"
+                   f"imm_p_stay = {self.imm[3]:g}\n"))
+
+
+#: the IMM banks ``exo tune kalman --imm`` compares by likelihood: factors on q (lower, upper) and p_stay
+IMM_Q_RANGES: tuple[tuple[float, float], ...] = ((0.003, 3.0), (0.003, 10.0), (0.003, 30.0), (0.01, 3.0), (0.01, 10.0),
+                                                 (0.01, 30.0), (0.03, 3.0), (0.03, 10.0), (0.03, 30.0))
+IMM_P_STAY: tuple[float, ...] = (0.95, 0.97, 0.985)
+
+
+def imm_fit(segments: Sequence[np.ndarray], q: np.ndarray, r: np.ndarray, dt: float,
+            imm: tuple[int, float, float, float]) -> tuple[float, float]:
+    """(mean NIS / dof, log-likelihood in nats) of the IMM bank ``imm`` on the wrenches ``segments`` (N_s, 18),
+    over the samples after each segment's burn-in, every segment from eq. 13 at its first sample. The NIS
+    is e^T S^-1 e with the mixture's innovation and covariance (:attr:`WrenchIMM.innovation_cov`), the
+    likelihood log Σ_j c̄_j N(e_j; 0, S_j)."""
+    from services.estimator.imm import WrenchIMM
+
+    ll, nis, n = 0.0, 0.0, 0
+    for z in segments:
+        bank = WrenchIMM(q, r, dt, imm[0], imm[1:3], imm[3])
+        bank.reset(z[0])
+        for k in range(z.shape[0]):
+            bank.step(z[k])
+            if k >= BURN_SAMPLES:
+                ll += bank.log_likelihood
+                e = bank.innovation
+                nis += float(e @ np.linalg.solve(bank.innovation_cov, e))
+                n += 1
+    if n == 0:
+        raise TuningError(f"the IMM bank needs segments longer than the {BURN_SAMPLES}-sample burn-in")
+    return nis / (n * z.shape[1]), ll
+
+
+def select_imm(segments: Sequence[np.ndarray], q: np.ndarray, r: np.ndarray, dt: float, modes: int,
+               q_ranges: Sequence[tuple[float, float]] = IMM_Q_RANGES, p_stays: Sequence[float] = IMM_P_STAY,
+               ) -> tuple[tuple[int, float, float, float], tuple[tuple[float, float, float, float, float], ...]]:
+    """The bank of ``modes`` modes over ``q_ranges`` x ``p_stays`` whose mean NIS / dof on the data is
+    closest to 1 (|log|; ties: the first): covariance matching, the criterion q itself is chosen by (the
+    lag-0 equation, Mehra 1970). Every candidate's (lower, upper, p_stay, mean NIS / dof, log-likelihood).
+    Maximum likelihood is reported, not used: it prefers wide banks whose modes' spread inflates the
+    mixture's S (docs/tuning.md). Deterministic."""
+    cands = []
+    for lo, hi in q_ranges:
+        for p in p_stays:
+            m, ll = imm_fit(segments, q, r, dt, (modes, lo, hi, p))
+            cands.append((float(lo), float(hi), float(p), m, ll))
+    best = min(range(len(cands)), key=lambda i: (abs(math.log(cands[i][3])), i))
+    lo, hi, p = cands[best][:3]
+    return (int(modes), lo, hi, p), tuple(cands)
 
 
 def tune_wrench(w_segments: Sequence[np.ndarray], jac_segments: Sequence[np.ndarray], dt: float,
                 q0: np.ndarray, sigma0: np.ndarray, q_adapt: tuple[float, float, float] | None = None,
-                order: int = 1, noise_segments: Sequence[np.ndarray] | None = None) -> WrenchTuning:
+                order: int = 1, noise_segments: Sequence[np.ndarray] | None = None,
+                imm_modes: int = 0) -> WrenchTuning:
     """Identify the wrench model's q (18) and sensor noise Σ_s (3 x 6 std) from contiguous segments of
     the wrenches (N_s, 3, 6) (N, N·m) and the sensor Jacobians (N_s, 3, 6, 7) of the same samples.
 
@@ -887,9 +948,16 @@ def tune_wrench(w_segments: Sequence[np.ndarray], jac_segments: Sequence[np.ndar
     sensor calibration). With at least CALIBRATION_MIN_S of them σ_i² comes from these, not from the
     armed segments: in admittance the exoskeleton yields to the noise of one sample, so the next
     sample's true force carries a copy of it (docs/tuning.md: up to 28 % of σ at a stiff handle), which
-    a white-noise fit that assumes the noise independent of the signal reads as more noise."""
+    a white-noise fit that assumes the noise independent of the signal reads as more noise.
+
+    ``imm_modes`` >= 2 (order 1, no adaptive Q): also the IMM bank of that many modes around the tuned q
+    (:class:`services.estimator.imm.WrenchIMM`), its q range and p_stay chosen by maximum likelihood
+    (:func:`select_imm`), and its filter check on the estimator core (``after_imm``)."""
     if order not in (1, 2):
         raise TuningError(f"wrench_order must be 1 or 2, got {order!r}")
+    if imm_modes and (order != 1 or q_adapt is not None or not 2 <= imm_modes <= IMM_MODES_MAX):
+        raise TuningError(f"the IMM bank ({imm_modes} modes) needs 2..{IMM_MODES_MAX} modes, wrench_order 1 and no "
+                          "adaptive Q")
     if order == 2 and q_adapt is not None:
         raise TuningError("the adaptive Q is for wrench_order 1 (the random walk); order 2 has a fixed Q")
     w_segments = [np.asarray(w, dtype=float) for w in w_segments]
@@ -932,6 +1000,17 @@ def tune_wrench(w_segments: Sequence[np.ndarray], jac_segments: Sequence[np.ndar
         if len(jac_segments) != len(flat):
             raise TuningError("the wrench and Jacobian segments must match")
         after_adaptive = check_filter_core(flat, jac_segments, make, "wrench")
+    imm, after_imm, cands = None, None, ()
+    if imm_modes:
+        from services.estimator.core import KalmanEstimator
+
+        imm, cands = select_imm(flat, q, r, dt, imm_modes)
+        if len(jac_segments) != len(flat):
+            raise TuningError("the wrench and Jacobian segments must match")
+        chosen = imm
+        after_imm = check_filter_core(flat, jac_segments, lambda: KalmanEstimator(
+            q, r[:6], r[6:12], r[12:], dt, model="wrench", imm=chosen), "wrench")
     return WrenchTuning(q, np.sqrt(sig2), r_mapped, before, after, n, len(flat), n * dt, dt, q0, sigma0,
                         q_adapt=q_adapt, after_adaptive=after_adaptive, order=order, q_order1=q1,
-                        after_order1=after1, noise_calibration_s=calib_s)
+                        after_order1=after1, noise_calibration_s=calib_s, imm=imm, after_imm=after_imm,
+                        imm_candidates=cands)

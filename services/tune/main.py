@@ -1,7 +1,7 @@
 """``exo tune``: gains from data.
 
     exo tune kalman REC.mcap [--model paper|per_cuff|wrench] [--r-model diagonal|sensor] [--q-adapt-tau S]
-                    [--order 1|2] [--ml] [--arm right] [--out FILE.toml] [--json]
+                    [--order 1|2] [--imm MODES] [--ml] [--arm right] [--out FILE.toml] [--json]
     exo tune hyper [--subjects S1,S2] [--holdout S3] [--out FILE.toml] [--seed N] [--state FILE]
                    [--budget N] [--targets 2,5,7] [--settle S] [--repeats K] [--pd | --no-pd] [--json]
 
@@ -23,6 +23,7 @@ from rich.console import Console
 from rich.table import Table
 
 from exo_ul8 import SENSORS
+from exo_ul8.config import IMM_MODES_MAX
 from exo_ul8.errors import ExoError
 from services.estimator.core import KALMAN_MODELS, R_MODELS
 from services.tune.kalman import (
@@ -53,6 +54,11 @@ def add_args(p: argparse.ArgumentParser) -> None:
     k.add_argument("--order", type=int, choices=(1, 2), default=1,
                    help="wrench: estimator.kalman.wrench_order, 1 = a random walk per wrench axis (q_wrench_*, "
                         "default), 2 = constant rate per axis (q_wrench_rate_*, a white-noise rate derivative)")
+    k.add_argument("--imm", type=int, default=0, metavar="MODES",
+                   help="wrench, order 1: also fit (and write into the snippet) an interacting-multiple-model bank "
+                        "of MODES random walks around the tuned q (Blom & Bar-Shalom 1988), its q range and p_stay "
+                        "by covariance matching (mean NIS / dof nearest 1; 10 modes is the documented choice); "
+                        "0 = none (default)")
     k.add_argument("--ml", action="store_true",
                    help="per_cuff --r-model sensor: refine Σ_s and q by maximum likelihood of the innovations "
                         "(a diagnostic, slow and biased by the random-walk model: docs/tuning.md)")
@@ -190,6 +196,17 @@ def print_sensor_space(t: SensorTuning | WrenchTuning, injected: np.ndarray | No
         rows.append(("per_cuff diagonal R, tuned", t.after_diagonal))
     if isinstance(t, WrenchTuning) and t.after_adaptive is not None and t.q_adapt is not None:
         rows.append((f"after, adaptive Q (τ {t.q_adapt[0]:g} s)", t.after_adaptive))
+    if isinstance(t, WrenchTuning) and t.after_imm is not None and t.imm is not None:
+        ti = Table(title=f"IMM bank of {t.imm[0]} modes per candidate: mean NIS / dof (the nearest to 1 is chosen) "
+                         "and log-likelihood of the innovations, nats (reported)")
+        for col in ("q range", "p_stay", "mean NIS / dof", "log-likelihood", "chosen"):
+            ti.add_column(col, justify="right")
+        for lo, hi, p, m, ll in t.imm_candidates:
+            chosen = (lo, hi, p) == t.imm[1:]
+            ti.add_row(f"[{lo:g}, {hi:g}] x q", f"{p:g}", f"{m:.4f}", f"{ll:.1f}", "*" if chosen else "")
+        console.print(ti)
+        rows.append((f"after, IMM ({t.imm[0]} modes, [{t.imm[1]:g}, {t.imm[2]:g}] x q, p_stay {t.imm[3]:g})",
+                     t.after_imm))
     console.print(_check_table(f"filter check ({t.model}) on {t.duration_s:.1f} s ({t.n_segments} segments), "
                                "1 s windows", rows))
     best = rows[-1][1]
@@ -217,11 +234,15 @@ def sensor_space_dict(t: SensorTuning | WrenchTuning, injected: np.ndarray | Non
         d["q_adapt"] = None if t.q_adapt is None else list(t.q_adapt)
         d["noise_calibration_s"] = t.noise_calibration_s
         d["after_adaptive"] = None if t.after_adaptive is None else t.after_adaptive.__dict__
+        d["imm"] = None if t.imm is None else {"modes": t.imm[0], "q_range": list(t.imm[1:3]), "p_stay": t.imm[3]}
+        d["imm_candidates"] = [{"q_range": [lo, hi], "p_stay": p, "nis_mean_per_dof": m, "log_likelihood": ll}
+                               for lo, hi, p, m, ll in t.imm_candidates]
+        d["after_imm"] = None if t.after_imm is None else t.after_imm.__dict__
         d["wrench_order"] = t.order
         if t.order == 2:
             d["q_order1"] = None if t.q_order1 is None else t.q_order1.tolist()
             d["after_order1"] = None if t.after_order1 is None else t.after_order1.__dict__
-    best = d.get("after_adaptive") or d["after"]
+    best = d.get("after_imm") or d.get("after_adaptive") or d["after"]
     d["model_fits"] = bool(best["nis_inside"] >= NIS_GOAL)
     if injected is not None:
         d["r_injected"] = injected.tolist()
@@ -248,6 +269,14 @@ def run_kalman(args: argparse.Namespace) -> int:
             raise ExoError("--order 2 (the constant-rate model) is for --model wrench")
         if args.order == 2 and args.q_adapt_tau > 0.0:
             raise ExoError("--q-adapt-tau is for --order 1 (the random walk); --order 2 has a fixed Q")
+        if args.imm:
+            if args.model != "wrench" or args.order != 1:
+                raise ExoError(f"--imm {args.imm}: the IMM bank is of the wrench model's random walks "
+                               "(--model wrench, --order 1)")
+            if args.q_adapt_tau > 0.0:
+                raise ExoError("--imm and --q-adapt-tau are two answers to one problem: choose one")
+            if not 2 <= args.imm <= IMM_MODES_MAX:
+                raise ExoError(f"--imm {args.imm}: the number of modes must be in [2, {IMM_MODES_MAX}] (0 = none)")
         c = contributions(args.recording, args.arm)
         cfg = c.cfg
         r0 = np.concatenate([cfg[f"estimator.kalman.r_{s}"] for s in SENSORS])
@@ -266,7 +295,7 @@ def run_kalman(args: argparse.Namespace) -> int:
                 adapt = (float(args.q_adapt_tau), lo, hi)
             calib = [c.wrench[s] for s in c.calibration_slices()]
             t = tune_wrench([c.wrench[s] for s in sl], [c.jac[s] for s in sl], c.dt, q0, sig0, adapt, args.order,
-                            noise_segments=calib)
+                            noise_segments=calib, imm_modes=args.imm)
         else:
             q0 = np.concatenate([cfg[f"estimator.kalman.q_{s}"] for s in SENSORS])
             if args.r_model == "sensor":

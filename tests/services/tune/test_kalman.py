@@ -476,3 +476,66 @@ def test_cli_uses_the_recorded_calibration_hold(tmp_path, capsys):
     assert out[True]["noise_calibration_s"] == pytest.approx(6.0, abs=0.05)
     assert np.all(np.abs(ratio_cal[:, :3] - 1) < 0.12), ratio_cal  # force axes: the sensor's own noise
     assert out[False]["noise_calibration_s"] == 0.0 and np.all(ratio_loop[:, :3] > 1.1), ratio_loop
+
+
+# ------------------------------------------------------------------ the IMM bank (rest and reach regimes)
+def _switching_walk(rng: np.random.Generator, n: int, sigma: np.ndarray) -> np.ndarray:
+    """(n, 3, 6) wrenches: random walks whose per-step std switches between rest (0.01 N, 0.0005 N·m) for
+    2 s and reaching (10 x that) for 1 s, all axes together, plus white sensor noise ``sigma``."""
+    step = np.tile([0.01, 0.01, 0.01, 0.0005, 0.0005, 0.0005], 3)
+    moving = (np.arange(n) % 300) >= 200
+    scale = np.where(moving, 10.0, 1.0)[:, None] * step[None]
+    w = np.cumsum(scale * rng.standard_normal((n, 18)), axis=0)
+    return w.reshape(n, 3, 6) + sigma[None] * rng.standard_normal((n, 3, 6))
+
+
+def test_imm_bank_fits_a_force_that_switches_between_rest_and_reach():
+    """One fixed q cannot fit both regimes (its NIS windows fall outside their bounds); the IMM bank chosen
+    by covariance matching is consistent (mean NIS / dof near 1, most windows inside) and deterministic."""
+    from services.tune.kalman import IMM_P_STAY, IMM_Q_RANGES, tune_wrench
+
+    rng = np.random.default_rng(8)
+    sigma = np.full((3, 6), 0.1) * np.array([1, 1, 1, 0.05, 0.05, 0.05])
+    n = 6000
+    w, jac = _switching_walk(rng, n, sigma), _poses_and_jacobians(n)
+    t = tune_wrench([w], [jac], DT, np.full(18, 100.0), np.full((3, 6), 0.15), imm_modes=8)
+    assert t.imm is not None and t.after_imm is not None
+    assert len(t.imm_candidates) == len(IMM_Q_RANGES) * len(IMM_P_STAY)
+    assert t.after.nis_inside < 0.3, t.after
+    assert t.after_imm.nis_inside >= 0.7, t.after_imm
+    assert t.after_imm.nis_mean_per_dof == pytest.approx(1.0, abs=0.05)
+    chosen = min(t.imm_candidates, key=lambda c: abs(np.log(c[3])))
+    assert t.imm == (8, *chosen[:3])
+    snippet = t.toml()
+    assert "imm_modes = 8\n" in snippet and f"imm_p_stay = {t.imm[3]:g}\n" in snippet
+    t2 = tune_wrench([w.copy()], [jac], DT, np.full(18, 100.0), np.full((3, 6), 0.15), imm_modes=8)
+    assert t2.toml() == snippet and t2.imm_candidates == t.imm_candidates
+    with pytest.raises(TuningError, match="IMM"):
+        tune_wrench([w], [jac], DT, np.full(18, 100.0), np.full((3, 6), 0.15), imm_modes=1)
+
+
+def test_cli_imm_writes_a_loadable_snippet_and_refuses_what_it_cannot_fit(tmp_path, capsys):
+    import tomllib
+
+    from exo_ul8.config import parse_config
+
+    rec = tmp_path / "rec.mcap"
+    _recording(rec, 21.0)
+    out_toml = tmp_path / "imm.toml"
+    rc, out, err = _run(capsys, str(rec), "--model", "wrench", "--imm", "4", "--json", "--out", str(out_toml))
+    assert rc == 0, err
+    d = json.loads(out)
+    assert d["imm"]["modes"] == 4 and d["after_imm"]["n_windows"] > 0 and len(d["imm_candidates"]) == 27
+    cfg = parse_config(tomllib.loads(out_toml.read_text()), str(out_toml)).arm("right")
+    assert cfg["estimator.kalman.imm_modes"] == 4
+    assert list(cfg["estimator.kalman.imm_q_range"]) == d["imm"]["q_range"]
+    assert cfg["estimator.kalman.imm_p_stay"] == d["imm"]["p_stay"]
+    rc, _out, err = _run(capsys, str(rec), "--model", "wrench", "--imm", "4")
+    assert rc == 0 and "IMM bank of 4 modes" in err and "after, IMM" in err, err
+    for argv, says in [(("--model", "per_cuff", "--imm", "4"), "--model wrench"),
+                       (("--model", "wrench", "--order", "2", "--imm", "4"), "--order 1"),
+                       (("--model", "wrench", "--imm", "4", "--q-adapt-tau", "0.5"), "choose one"),
+                       (("--model", "wrench", "--imm", "1"), "[2, 16]"),
+                       (("--model", "wrench", "--imm", "99"), "[2, 16]")]:
+        rc, _out, err = _run(capsys, str(rec), *argv)
+        assert rc == 2 and says in err, (argv, err)
