@@ -170,6 +170,14 @@ def main(argv: list[str] | None = None) -> int:
             stats = time_batches(lambda i, est=est, samples=samples: est.step(samples[i % N_INPUTS]), steps, batch)
             results.append({"case": "estimator step (Jacobians+contrib+A+B+comfort+msg)", "arm": arm,
                             "scheme": scheme, **stats})
+        # scheme B's opt-in models (docs/tuning.md), the same full step
+        for label, changes in (("wrench", {}), ("wrench, adaptive Q", {"estimator.kalman.q_adapt_tau_s": 0.5}),
+                               ("wrench, order 2", {"estimator.kalman.wrench_order": 2}),
+                               ("wrench, IMM 10 modes", {"estimator.kalman.imm_modes": 10})):
+            est = Estimator(cfg.with_changes({"estimator.scheme": "B", "estimator.kalman.model": "wrench",
+                                              **changes}), model)
+            stats = time_batches(lambda i, est=est, samples=samples: est.step(samples[i % N_INPUTS]), steps, batch)
+            results.append({"case": f"  estimator step, scheme B {label}", "arm": arm, "scheme": "B", **stats})
         # same-run baseline: the general path (model.sensor_jacobians, as before the pinocchio fast path)
         est = Estimator(cfg, _GeneralModel(model))
         stats = time_batches(lambda i, est=est, samples=samples: est.step(samples[i % N_INPUTS]), steps, batch)

@@ -374,8 +374,18 @@ def _block_result(blk: Block, arm: str, S: SensorSeries, trial: Trial, kin: Kine
 def _kalman_model(trial: Trial, arm: str) -> str | None:
     """Scheme B's measurement model in the config recorded at the start (a live change is not seen)."""
     cfg = trial.config(arm) or {}
-    model = cfg.get("estimator", {}).get("kalman", {}).get("model")
-    return str(model) if model is not None else None
+    kal = cfg.get("estimator", {}).get("kalman", {})
+    model = kal.get("model")
+    if model is None:
+        return None
+    if model == "wrench":  # which of the wrench model's variants (docs/tuning.md)
+        if int(kal.get("imm_modes", 0) or 0) > 0:
+            return f"wrench (IMM {int(kal['imm_modes'])} modes)"
+        if float(kal.get("q_adapt_tau_s", 0.0) or 0.0) > 0.0:
+            return "wrench (adaptive Q)"
+        if int(kal.get("wrench_order", 1) or 1) == 2:
+            return "wrench (order 2)"
+    return str(model)
 
 
 def _truth_error(trial: Trial, arm: str, at_t_ns: np.ndarray) -> np.ndarray | None:

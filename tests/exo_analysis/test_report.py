@@ -119,6 +119,14 @@ def test_scheme_b_blocks_name_the_kalman_model_of_the_recorded_config(tmp_path):
     _known_trial(path2)  # no config recorded: the model is not guessed
     assert [b.kalman_model for b in compute_report(load_trial(path2), kinematics={"right": PointKinematics()}
                                                    ).blocks] == [None, None]
+    for kal, name in [({"model": "wrench", "imm_modes": 10}, "wrench (IMM 10 modes)"),
+                      ({"model": "wrench", "q_adapt_tau_s": 0.5}, "wrench (adaptive Q)"),
+                      ({"model": "wrench", "wrench_order": 2}, "wrench (order 2)"),
+                      ({"model": "wrench", "imm_modes": 0, "wrench_order": 1}, "wrench")]:
+        p3 = tmp_path / f"{name.replace(' ', '_')}.mcap"
+        _known_trial(p3, config_right={"estimator": {"kalman": kal}})
+        assert [b.kalman_model for b in compute_report(load_trial(p3), kinematics={"right": PointKinematics()}
+                                                       ).blocks] == [None, name]
 
 
 def test_holds_during_a_move_are_reported(tmp_path):
