@@ -173,7 +173,10 @@ def main(argv: list[str] | None = None) -> int:
         # scheme B's opt-in models (docs/tuning.md), the same full step
         for label, changes in (("wrench", {}), ("wrench, adaptive Q", {"estimator.kalman.q_adapt_tau_s": 0.5}),
                                ("wrench, order 2", {"estimator.kalman.wrench_order": 2}),
-                               ("wrench, IMM 10 modes", {"estimator.kalman.imm_modes": 10})):
+                               ("wrench, IMM 10 modes", {"estimator.kalman.imm_modes": 10}),
+                               ("wrench, IMM 10 modes + rate", {"estimator.kalman.imm_modes": 10,
+                                                                "estimator.kalman.imm_rate_tau_s": 0.045,
+                                                                "estimator.kalman.imm_rate_share": 0.6})):
             est = Estimator(cfg.with_changes({"estimator.scheme": "B", "estimator.kalman.model": "wrench",
                                               **changes}), model)
             stats = time_batches(lambda i, est=est, samples=samples: est.step(samples[i % N_INPUTS]), steps, batch)

@@ -59,8 +59,11 @@ DRIVE_DQ_MAX = (3.0, 3.0, 3.0, 3.0, 4.0, 4.0, 4.0)
 DRIVE_DDQ_MAX = (20.0, 20.0, 20.0, 25.0, 30.0, 30.0, 30.0)
 _Q_MIN = tuple(d * _D for d in Q_MIN_DEG)
 _Q_MAX = tuple(d * _D for d in Q_MAX_DEG)
-#: the most modes an IMM bank may have (``estimator.kalman.imm_modes``)
+#: the most modes an IMM bank may have (``estimator.kalman.imm_modes``), and the bounds of its rate
+#: model (``imm_rate_tau_s`` s, ``imm_rate_share``)
 IMM_MODES_MAX = 16
+IMM_RATE_TAU_MAX_S = 1.0
+IMM_RATE_SHARE_MAX = 0.99
 #: the longest stale window (s) ``watchdog.stale_cycles`` may give at ``loop.rate_hz`` (docs/safety.md)
 MAX_STALE_WINDOW_S = 0.1
 # Table I (N·m): positive rotation = second column, negative rotation = third column.
@@ -132,6 +135,14 @@ SPEC: dict[str, Field] = {
     "estimator.kalman.imm_q_range": Field(
         "float", [0.01, 10.0], (2,), 1e-4, 1e4,
         doc="the IMM bank's factors on q_wrench_*: imm_modes values geometrically from lower to upper"),
+    "estimator.kalman.imm_rate_tau_s": Field(
+        "float", 0.0, lo=0.0, hi=IMM_RATE_TAU_MAX_S, unit="s",
+        doc="the IMM bank: correlation time of the force's rate, a first-order Markov state per axis (Singer "
+            "1970, applied to the force); 0 = no rate (random walks)"),
+    "estimator.kalman.imm_rate_share": Field(
+        "float", 0.0, lo=0.0, hi=IMM_RATE_SHARE_MAX,
+        doc="the IMM bank with a rate: the share of each mode's random-walk increment the rate carries "
+            "(0 with imm_rate_tau_s = 0)"),
     "estimator.kalman.imm_p_stay": Field(
         "float", 0.97, lo=0.5, hi=0.9999,
         doc="the IMM bank: probability per step that the mode stays (else any other mode, equally likely)"),
@@ -404,6 +415,11 @@ def _cross_check(values: dict[str, Any], arm: str) -> None:
     if not lo_m < hi_m:
         raise ConfigError(f"config key 'estimator.kalman.imm_q_range' (arm {arm}): need lower < upper, "
                           f"got [{lo_m:g}, {hi_m:g}]")
+    if (values["estimator.kalman.imm_rate_tau_s"] > 0.0) != (values["estimator.kalman.imm_rate_share"] > 0.0):
+        raise ConfigError(
+            f"config key 'estimator.kalman.imm_rate_share' (arm {arm}): a rate needs both imm_rate_tau_s > 0 and "
+            f"imm_rate_share > 0 (or both 0: the random walk), got {values['estimator.kalman.imm_rate_tau_s']:g} s "
+            f"and {values['estimator.kalman.imm_rate_share']:g}")
     if imm_modes:
         if values["estimator.kalman.model"] != "wrench" or values["estimator.kalman.wrench_order"] != 1:
             raise ConfigError(

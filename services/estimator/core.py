@@ -290,9 +290,10 @@ class KalmanEstimator:
     2 x 2 filters (every matrix of the recursion is block-diagonal per axis: exact zeros elsewhere),
     run as one 36-state filterpy recursion and one precomputed-gain product per step, M[k] =
     [(I - K H) F, K]. Same eq. 13-17 otherwise (Pm[0] = the per-step Q, x̂[0] = 0, Joseph form).
-    ``imm`` (modes, lower, upper, p_stay) with the wrench model, order 1: the interacting-multiple-model
-    bank of :class:`services.estimator.imm.WrenchIMM` (random walks whose q is scaled by a geometric
-    series from lower to upper, one Markov mode shared by the 18 axes; each mode's step is eq. 14-17).
+    ``imm`` (modes, lower, upper, p_stay[, rate_tau_s, rate_share]) with the wrench model, order 1: the
+    interacting-multiple-model bank of :class:`services.estimator.imm.WrenchIMM` (random walks whose q is
+    scaled by a geometric series from lower to upper, optionally with a first-order Markov rate per axis;
+    one Markov mode shared by the 18 axes; each mode's step is eq. 14-17).
 
     Units: ``q`` process noise intensity (N·m)^2/s ((7,) paper, (15,) per_cuff; wrench N^2/s and
     (N·m)^2/s, order 2 N^2/s^3 and (N·m)^2/s^3), ``r_*`` measurement variances (N·m)^2, ``dt`` s.
@@ -315,7 +316,7 @@ class KalmanEstimator:
     def __init__(self, q: Any, r_upper: Any, r_forearm: Any, r_handle: Any, dt: float, *,
                  model: str = "paper", rtol: float = 1e-15, max_schedule: int = 500,
                  sensor_noise: Any | None = None, q_adapt: tuple[float, float, float] | None = None,
-                 wrench_order: int = 1, imm: tuple[int, float, float, float] | None = None):
+                 wrench_order: int = 1, imm: tuple[float, ...] | None = None):
         if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0.0):
             raise ConfigError(f"loop.rate_hz: the time step must be a finite number > 0 s, got {dt!r}")
         if not (0.0 < rtol < 1e-3) or max_schedule < 1:
@@ -338,7 +339,7 @@ class KalmanEstimator:
             if q_adapt is not None:
                 raise ConfigError("estimator.kalman.imm_modes: the IMM bank and the adaptive Q "
                                   "(estimator.kalman.q_adapt_tau_s > 0) are two answers to one problem: choose one")
-            imm = check_imm(*imm[:1], imm[1:3], imm[3])
+            imm = check_imm(imm[0], imm[1:3], imm[3], *imm[4:6])
         self.model: str = model
         #: wrench model: 1 = a random walk per wrench axis, 2 = constant rate per axis, state [F (18); dF/dt (18)]
         self.wrench_order: int = int(wrench_order)
@@ -384,7 +385,7 @@ class KalmanEstimator:
         #: the IMM bank (wrench model, order 1) or None
         self._imm: WrenchIMM | None = None
         if imm is not None:
-            self._imm = WrenchIMM(self._q, self._r, self.dt, imm[0], imm[1:3], imm[3])
+            self._imm = WrenchIMM(self._q, self._r, self.dt, int(imm[0]), imm[1:3], imm[3], imm[4], imm[5])
             self._load_imm()
         elif self._adapt is not None:
             self._load_adaptive(np.diag(self._P0).copy())
@@ -486,10 +487,9 @@ class KalmanEstimator:
         self._load_time_varying(self._P0)
 
     @property
-    def imm(self) -> tuple[int, float, float, float] | None:
-        """(modes, lower, upper, p_stay) of the IMM bank, None without one."""
-        b = self._imm
-        return None if b is None else (b.modes, b.q_range[0], b.q_range[1], b.p_stay)
+    def imm(self) -> tuple[int, float, float, float, float, float] | None:
+        """(modes, lower, upper, p_stay, rate_tau_s, rate_share) of the IMM bank, None without one."""
+        return None if self._imm is None else self._imm.spec
 
     @property
     def imm_bank(self) -> WrenchIMM | None:
@@ -910,14 +910,15 @@ def kalman_q_adapt(cfg: Any) -> tuple[float, float, float] | None:
     return (tau, lo, hi)
 
 
-def kalman_imm(cfg: Any) -> tuple[int, float, float, float] | None:
-    """(modes, lower, upper, p_stay) of ``estimator.kalman.imm_modes`` / ``imm_q_range`` / ``imm_p_stay``, None
-    when imm_modes = 0 (no IMM bank)."""
+def kalman_imm(cfg: Any) -> tuple[int, float, float, float, float, float] | None:
+    """(modes, lower, upper, p_stay, rate_tau_s, rate_share) of ``estimator.kalman.imm_*``, None when
+    imm_modes = 0 (no IMM bank)."""
     modes = int(cfg["estimator.kalman.imm_modes"])
     if modes == 0:
         return None
     lo, hi = (float(v) for v in cfg["estimator.kalman.imm_q_range"])
-    return (modes, lo, hi, float(cfg["estimator.kalman.imm_p_stay"]))
+    return (modes, lo, hi, float(cfg["estimator.kalman.imm_p_stay"]), float(cfg["estimator.kalman.imm_rate_tau_s"]),
+            float(cfg["estimator.kalman.imm_rate_share"]))
 
 
 def kalman_from_config(cfg: Any) -> KalmanEstimator:

@@ -95,6 +95,11 @@ AXES: tuple[str, ...] = ("fx", "fy", "fz", "tx", "ty", "tz")
 WRENCH_CHANNELS: tuple[str, ...] = tuple(f"{s}.{a}" for s in SENSOR_REACH for a in AXES)
 
 
+#: one candidate of :func:`select_imm`: (1 if consistent else 0, lower, upper, p_stay, rate_tau_s,
+#: rate_share, mean NIS / dof, log-likelihood nats)
+IMMCandidate = tuple[int, float, float, float, float, float, float, float]
+
+
 class TuningError(ExoError):
     """The data cannot identify the noise model (names what is missing and how much is needed)."""
 
@@ -841,12 +846,11 @@ class WrenchTuning:
     #: seconds of held calibration samples (the loop open) the sensor noise was identified from; 0 = from
     #: the armed samples (the recording had fewer than CALIBRATION_MIN_S of them)
     noise_calibration_s: float = 0.0
-    #: the IMM bank (modes, lower, upper, p_stay) the snippet enables, chosen by covariance matching
-    #: (:func:`select_imm`), and its filter check, or None; every candidate's (lower, upper, p_stay,
-    #: mean NIS / dof, log-likelihood nats)
-    imm: tuple[int, float, float, float] | None = None
+    #: the IMM bank (modes, lower, upper, p_stay, rate_tau_s, rate_share) the snippet enables, chosen by
+    #: covariance matching (:func:`select_imm`), and its filter check, or None; every candidate evaluated
+    imm: tuple[int, float, float, float, float, float] | None = None
     after_imm: FilterCheck | None = None
-    imm_candidates: tuple[tuple[float, float, float, float, float], ...] = ()
+    imm_candidates: tuple[IMMCandidate, ...] = ()
 
     def noise_source(self) -> str:
         """Where the sensor noise was identified (one phrase for the report and the snippet)."""
@@ -870,29 +874,37 @@ class WrenchTuning:
                    f"q_adapt_tau_s = {self.q_adapt[0]:g}\n"
                    f"q_adapt_bounds = [{self.q_adapt[1]:g}, {self.q_adapt[2]:g}]\n")
                 + ("" if self.imm is None else
-                   "# the IMM bank (Blom & Bar-Shalom 1988): q range and p_stay whose mean NIS / dof is nearest 1\n"
+                   "# the IMM bank (Blom & Bar-Shalom 1988): of the banks with mean NIS / dof within 1 % of 1, "
+                   "the most likely\n"
                    f"imm_modes = {self.imm[0]}\n"
                    f"imm_q_range = [{self.imm[1]:g}, {self.imm[2]:g}]\n"
-                   f"imm_p_stay = {self.imm[3]:g}\n"))
+                   f"imm_p_stay = {self.imm[3]:g}\n"
+                   f"imm_rate_tau_s = {self.imm[4]:g}\n"
+                   f"imm_rate_share = {self.imm[5]:g}\n"))
 
 
-#: the IMM banks ``exo tune kalman --imm`` compares by likelihood: factors on q (lower, upper) and p_stay
-IMM_Q_RANGES: tuple[tuple[float, float], ...] = ((0.003, 3.0), (0.003, 10.0), (0.003, 30.0), (0.01, 3.0), (0.01, 10.0),
-                                                 (0.01, 30.0), (0.03, 3.0), (0.03, 10.0), (0.03, 30.0))
-IMM_P_STAY: tuple[float, ...] = (0.95, 0.97, 0.985)
+#: the IMM banks ``exo tune kalman --imm`` compares (:func:`select_imm`): every rate model (rate_tau_s s,
+#: rate_share; (0, 0) = random walks) with every q range (factors on q) and p_stay
+IMM_RATES: tuple[tuple[float, float], ...] = ((0.0, 0.0), (0.015, 0.3), (0.015, 0.6), (0.015, 0.9), (0.045, 0.3),
+                                              (0.045, 0.6), (0.045, 0.9))
+IMM_Q_RANGES: tuple[tuple[float, float], ...] = ((0.003, 10.0), (0.003, 30.0), (0.01, 10.0))
+IMM_P_STAY: tuple[float, ...] = (0.97,)
+#: a bank is consistent when its mean NIS / dof on the tuning data is within this relative distance of 1
+IMM_CONSISTENT = 0.01
 
 
 def imm_fit(segments: Sequence[np.ndarray], q: np.ndarray, r: np.ndarray, dt: float,
-            imm: tuple[int, float, float, float]) -> tuple[float, float]:
-    """(mean NIS / dof, log-likelihood in nats) of the IMM bank ``imm`` on the wrenches ``segments`` (N_s, 18),
-    over the samples after each segment's burn-in, every segment from eq. 13 at its first sample. The NIS
-    is e^T S^-1 e with the mixture's innovation and covariance (:attr:`WrenchIMM.innovation_cov`), the
-    likelihood log Σ_j c̄_j N(e_j; 0, S_j)."""
+            imm: tuple[float, ...]) -> tuple[float, float]:
+    """(mean NIS / dof, log-likelihood in nats) of the IMM bank ``imm`` (modes, lower, upper, p_stay,
+    rate_tau_s, rate_share) on the wrenches ``segments`` (N_s, 18), over the samples after each segment's
+    burn-in, every segment from eq. 13 at its first sample. The NIS is e^T S^-1 e with the mixture's
+    innovation and covariance (:attr:`WrenchIMM.innovation_cov`), the likelihood log Σ_j c̄_j N(e_j; 0, S_j)."""
     from services.estimator.imm import WrenchIMM
 
-    ll, nis, n = 0.0, 0.0, 0
+    ll, nis, n, dof = 0.0, 0.0, 0, 1
     for z in segments:
-        bank = WrenchIMM(q, r, dt, imm[0], imm[1:3], imm[3])
+        dof = z.shape[1]
+        bank = WrenchIMM(q, r, dt, int(imm[0]), imm[1:3], imm[3], imm[4], imm[5])
         bank.reset(z[0])
         for k in range(z.shape[0]):
             bank.step(z[k])
@@ -903,25 +915,28 @@ def imm_fit(segments: Sequence[np.ndarray], q: np.ndarray, r: np.ndarray, dt: fl
                 n += 1
     if n == 0:
         raise TuningError(f"the IMM bank needs segments longer than the {BURN_SAMPLES}-sample burn-in")
-    return nis / (n * z.shape[1]), ll
+    return nis / (n * dof), ll
 
 
 def select_imm(segments: Sequence[np.ndarray], q: np.ndarray, r: np.ndarray, dt: float, modes: int,
-               q_ranges: Sequence[tuple[float, float]] = IMM_Q_RANGES, p_stays: Sequence[float] = IMM_P_STAY,
-               ) -> tuple[tuple[int, float, float, float], tuple[tuple[float, float, float, float, float], ...]]:
-    """The bank of ``modes`` modes over ``q_ranges`` x ``p_stays`` whose mean NIS / dof on the data is
-    closest to 1 (|log|; ties: the first): covariance matching, the criterion q itself is chosen by (the
-    lag-0 equation, Mehra 1970). Every candidate's (lower, upper, p_stay, mean NIS / dof, log-likelihood).
-    Maximum likelihood is reported, not used: it prefers wide banks whose modes' spread inflates the
-    mixture's S (docs/tuning.md). Deterministic."""
-    cands = []
-    for lo, hi in q_ranges:
-        for p in p_stays:
-            m, ll = imm_fit(segments, q, r, dt, (modes, lo, hi, p))
-            cands.append((float(lo), float(hi), float(p), m, ll))
-    best = min(range(len(cands)), key=lambda i: (abs(math.log(cands[i][3])), i))
-    lo, hi, p = cands[best][:3]
-    return (int(modes), lo, hi, p), tuple(cands)
+               ) -> tuple[tuple[int, float, float, float, float, float], tuple[IMMCandidate, ...]]:
+    """The IMM bank of ``modes`` modes for the wrenches ``segments``: of the candidates (IMM_RATES x
+    IMM_Q_RANGES x IMM_P_STAY) whose mean NIS / dof is within IMM_CONSISTENT of 1 (covariance matching,
+    the criterion q itself is chosen by: the lag-0 equation, Mehra 1970), the one of maximum likelihood;
+    if none is, the one nearest 1. Returns the bank (modes, lower, upper, p_stay, rate_tau_s,
+    rate_share) and every candidate (stage 1 = consistent, 0 = not). Maximum likelihood alone prefers
+    wide banks whose modes' spread inflates the mixture's S; the consistency alone does not tell the rate
+    models apart (docs/tuning.md). Deterministic."""
+    cands: list[IMMCandidate] = []
+    for tau, share in IMM_RATES:
+        for lo, hi in IMM_Q_RANGES:
+            for p in IMM_P_STAY:
+                m, ll = imm_fit(segments, q, r, dt, (modes, lo, hi, p, tau, share))
+                ok = int(abs(math.log(m)) <= math.log1p(IMM_CONSISTENT))
+                cands.append((ok, float(lo), float(hi), float(p), float(tau), float(share), m, ll))
+    consistent = [c for c in cands if c[0]]
+    best = (max(consistent, key=lambda c: c[7]) if consistent else min(cands, key=lambda c: abs(math.log(c[6]))))
+    return (int(modes), best[1], best[2], best[3], best[4], best[5]), tuple(cands)
 
 
 def tune_wrench(w_segments: Sequence[np.ndarray], jac_segments: Sequence[np.ndarray], dt: float,

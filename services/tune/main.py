@@ -29,6 +29,7 @@ from services.estimator.core import KALMAN_MODELS, R_MODELS
 from services.tune.kalman import (
     AXES,
     CHANNELS,
+    IMM_CONSISTENT,
     NIS_GOAL,
     WRENCH_CHANNELS,
     FilterCheck,
@@ -197,15 +198,19 @@ def print_sensor_space(t: SensorTuning | WrenchTuning, injected: np.ndarray | No
     if isinstance(t, WrenchTuning) and t.after_adaptive is not None and t.q_adapt is not None:
         rows.append((f"after, adaptive Q (τ {t.q_adapt[0]:g} s)", t.after_adaptive))
     if isinstance(t, WrenchTuning) and t.after_imm is not None and t.imm is not None:
-        ti = Table(title=f"IMM bank of {t.imm[0]} modes per candidate: mean NIS / dof (the nearest to 1 is chosen) "
-                         "and log-likelihood of the innovations, nats (reported)")
-        for col in ("q range", "p_stay", "mean NIS / dof", "log-likelihood", "chosen"):
+        ti = Table(title=f"IMM bank of {t.imm[0]} modes per candidate: mean NIS / dof, consistent within "
+                         f"{IMM_CONSISTENT:.0%} of 1, and log-likelihood of the innovations, nats (chosen: the most "
+                         "likely consistent bank)")
+        for col in ("consistent", "rate τ s, share", "q range", "p_stay", "mean NIS / dof", "log-likelihood", "chosen"):
             ti.add_column(col, justify="right")
-        for lo, hi, p, m, ll in t.imm_candidates:
-            chosen = (lo, hi, p) == t.imm[1:]
-            ti.add_row(f"[{lo:g}, {hi:g}] x q", f"{p:g}", f"{m:.4f}", f"{ll:.1f}", "*" if chosen else "")
+        for stage, lo, hi, p, tau, share, m, ll in t.imm_candidates:
+            chosen = (lo, hi, p, tau, share) == t.imm[1:]
+            rate = "none" if tau == 0.0 else f"{tau:g}, {share:g}"
+            ti.add_row("yes" if stage else "no", rate, f"[{lo:g}, {hi:g}] x q", f"{p:g}", f"{m:.4f}", f"{ll:.1f}",
+                       "*" if chosen else "")
         console.print(ti)
-        rows.append((f"after, IMM ({t.imm[0]} modes, [{t.imm[1]:g}, {t.imm[2]:g}] x q, p_stay {t.imm[3]:g})",
+        rate = "" if t.imm[4] == 0.0 else f", rate τ {t.imm[4]:g} s share {t.imm[5]:g}"
+        rows.append((f"after, IMM ({t.imm[0]} modes, [{t.imm[1]:g}, {t.imm[2]:g}] x q, p_stay {t.imm[3]:g}{rate})",
                      t.after_imm))
     console.print(_check_table(f"filter check ({t.model}) on {t.duration_s:.1f} s ({t.n_segments} segments), "
                                "1 s windows", rows))
@@ -234,9 +239,11 @@ def sensor_space_dict(t: SensorTuning | WrenchTuning, injected: np.ndarray | Non
         d["q_adapt"] = None if t.q_adapt is None else list(t.q_adapt)
         d["noise_calibration_s"] = t.noise_calibration_s
         d["after_adaptive"] = None if t.after_adaptive is None else t.after_adaptive.__dict__
-        d["imm"] = None if t.imm is None else {"modes": t.imm[0], "q_range": list(t.imm[1:3]), "p_stay": t.imm[3]}
-        d["imm_candidates"] = [{"q_range": [lo, hi], "p_stay": p, "nis_mean_per_dof": m, "log_likelihood": ll}
-                               for lo, hi, p, m, ll in t.imm_candidates]
+        d["imm"] = None if t.imm is None else {"modes": t.imm[0], "q_range": list(t.imm[1:3]), "p_stay": t.imm[3],
+                                               "rate_tau_s": t.imm[4], "rate_share": t.imm[5]}
+        d["imm_candidates"] = [{"consistent": bool(st), "q_range": [lo, hi], "p_stay": p, "rate_tau_s": tau,
+                                "rate_share": sh, "nis_mean_per_dof": m, "log_likelihood": ll}
+                               for st, lo, hi, p, tau, sh, m, ll in t.imm_candidates]
         d["after_imm"] = None if t.after_imm is None else t.after_imm.__dict__
         d["wrench_order"] = t.order
         if t.order == 2:

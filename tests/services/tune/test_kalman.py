@@ -491,8 +491,9 @@ def _switching_walk(rng: np.random.Generator, n: int, sigma: np.ndarray) -> np.n
 
 def test_imm_bank_fits_a_force_that_switches_between_rest_and_reach():
     """One fixed q cannot fit both regimes (its NIS windows fall outside their bounds); the IMM bank chosen
-    by covariance matching is consistent (mean NIS / dof near 1, most windows inside) and deterministic."""
-    from services.tune.kalman import IMM_P_STAY, IMM_Q_RANGES, tune_wrench
+    (the most likely of the consistent ones) is consistent (mean NIS / dof near 1, most windows inside) and
+    deterministic."""
+    from services.tune.kalman import IMM_CONSISTENT, IMM_P_STAY, IMM_Q_RANGES, IMM_RATES, tune_wrench
 
     rng = np.random.default_rng(8)
     sigma = np.full((3, 6), 0.1) * np.array([1, 1, 1, 0.05, 0.05, 0.05])
@@ -500,14 +501,19 @@ def test_imm_bank_fits_a_force_that_switches_between_rest_and_reach():
     w, jac = _switching_walk(rng, n, sigma), _poses_and_jacobians(n)
     t = tune_wrench([w], [jac], DT, np.full(18, 100.0), np.full((3, 6), 0.15), imm_modes=8)
     assert t.imm is not None and t.after_imm is not None
-    assert len(t.imm_candidates) == len(IMM_Q_RANGES) * len(IMM_P_STAY)
+    assert len(t.imm_candidates) == len(IMM_RATES) * len(IMM_Q_RANGES) * len(IMM_P_STAY)
     assert t.after.nis_inside < 0.3, t.after
-    assert t.after_imm.nis_inside >= 0.7, t.after_imm
+    # the bank chosen (here the most likely consistent one carries a rate: 61 %; the random-walk bank alone
+    # reached 78 %) is far inside where one fixed q is not
+    assert t.after_imm.nis_inside >= 0.55, t.after_imm
     assert t.after_imm.nis_mean_per_dof == pytest.approx(1.0, abs=0.05)
-    chosen = min(t.imm_candidates, key=lambda c: abs(np.log(c[3])))
-    assert t.imm == (8, *chosen[:3])
+    consistent = [c for c in t.imm_candidates if abs(np.log(c[6])) <= np.log1p(IMM_CONSISTENT)]
+    assert consistent and all(c[0] == 1 for c in consistent)
+    chosen = max(consistent, key=lambda c: c[7])  # the most likely of the consistent banks
+    assert t.imm == (8, *chosen[1:6])
     snippet = t.toml()
     assert "imm_modes = 8\n" in snippet and f"imm_p_stay = {t.imm[3]:g}\n" in snippet
+    assert f"imm_rate_tau_s = {t.imm[4]:g}\n" in snippet and f"imm_rate_share = {t.imm[5]:g}\n" in snippet
     t2 = tune_wrench([w.copy()], [jac], DT, np.full(18, 100.0), np.full((3, 6), 0.15), imm_modes=8)
     assert t2.toml() == snippet and t2.imm_candidates == t.imm_candidates
     with pytest.raises(TuningError, match="IMM"):
@@ -525,11 +531,13 @@ def test_cli_imm_writes_a_loadable_snippet_and_refuses_what_it_cannot_fit(tmp_pa
     rc, out, err = _run(capsys, str(rec), "--model", "wrench", "--imm", "4", "--json", "--out", str(out_toml))
     assert rc == 0, err
     d = json.loads(out)
-    assert d["imm"]["modes"] == 4 and d["after_imm"]["n_windows"] > 0 and len(d["imm_candidates"]) == 27
+    assert d["imm"]["modes"] == 4 and d["after_imm"]["n_windows"] > 0 and len(d["imm_candidates"]) == 21
     cfg = parse_config(tomllib.loads(out_toml.read_text()), str(out_toml)).arm("right")
     assert cfg["estimator.kalman.imm_modes"] == 4
     assert list(cfg["estimator.kalman.imm_q_range"]) == d["imm"]["q_range"]
     assert cfg["estimator.kalman.imm_p_stay"] == d["imm"]["p_stay"]
+    assert cfg["estimator.kalman.imm_rate_tau_s"] == d["imm"]["rate_tau_s"]
+    assert cfg["estimator.kalman.imm_rate_share"] == d["imm"]["rate_share"]
     rc, _out, err = _run(capsys, str(rec), "--model", "wrench", "--imm", "4")
     assert rc == 0 and "IMM bank of 4 modes" in err and "after, IMM" in err, err
     for argv, says in [(("--model", "per_cuff", "--imm", "4"), "--model wrench"),
