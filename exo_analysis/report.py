@@ -380,7 +380,8 @@ def _kalman_model(trial: Trial, arm: str) -> str | None:
         return None
     if model == "wrench":  # which of the wrench model's variants (docs/tuning.md)
         if int(kal.get("imm_modes", 0) or 0) > 0:
-            return f"wrench (IMM {int(kal['imm_modes'])} modes)"
+            rate = ", rate" if float(kal.get("imm_rate_tau_s", 0.0) or 0.0) > 0.0 else ""
+            return f"wrench (IMM {int(kal['imm_modes'])} modes{rate})"
         if float(kal.get("q_adapt_tau_s", 0.0) or 0.0) > 0.0:
             return "wrench (adaptive Q)"
         if int(kal.get("wrench_order", 1) or 1) == 2:

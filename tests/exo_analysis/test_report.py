@@ -120,6 +120,8 @@ def test_scheme_b_blocks_name_the_kalman_model_of_the_recorded_config(tmp_path):
     assert [b.kalman_model for b in compute_report(load_trial(path2), kinematics={"right": PointKinematics()}
                                                    ).blocks] == [None, None]
     for kal, name in [({"model": "wrench", "imm_modes": 10}, "wrench (IMM 10 modes)"),
+                      ({"model": "wrench", "imm_modes": 10, "imm_rate_tau_s": 0.045, "imm_rate_share": 0.6},
+                       "wrench (IMM 10 modes, rate)"),
                       ({"model": "wrench", "q_adapt_tau_s": 0.5}, "wrench (adaptive Q)"),
                       ({"model": "wrench", "wrench_order": 2}, "wrench (order 2)"),
                       ({"model": "wrench", "imm_modes": 0, "wrench_order": 1}, "wrench")]:
