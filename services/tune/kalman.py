@@ -889,8 +889,10 @@ IMM_RATES: tuple[tuple[float, float], ...] = ((0.0, 0.0), (0.015, 0.3), (0.015, 
                                               (0.045, 0.6), (0.045, 0.9))
 IMM_Q_RANGES: tuple[tuple[float, float], ...] = ((0.003, 10.0), (0.003, 30.0), (0.01, 10.0))
 IMM_P_STAY: tuple[float, ...] = (0.97,)
-#: a bank is consistent when its mean NIS / dof on the tuning data is within this relative distance of 1
+#: a bank is consistent when its mean NIS / dof on the tuning data is within this relative distance of 1;
+#: if none is, the next tolerance (:func:`select_imm`)
 IMM_CONSISTENT = 0.01
+IMM_CONSISTENT_WIDER: tuple[float, ...] = (0.02, 0.05)
 
 
 def imm_fit(segments: Sequence[np.ndarray], q: np.ndarray, r: np.ndarray, dt: float,
@@ -923,17 +925,20 @@ def select_imm(segments: Sequence[np.ndarray], q: np.ndarray, r: np.ndarray, dt:
     """The IMM bank of ``modes`` modes for the wrenches ``segments``: of the candidates (IMM_RATES x
     IMM_Q_RANGES x IMM_P_STAY) whose mean NIS / dof is within IMM_CONSISTENT of 1 (covariance matching,
     the criterion q itself is chosen by: the lag-0 equation, Mehra 1970), the one of maximum likelihood;
-    if none is, the one nearest 1. Returns the bank (modes, lower, upper, p_stay, rate_tau_s,
-    rate_share) and every candidate (stage 1 = consistent, 0 = not). Maximum likelihood alone prefers
+    if none is, the same within the first of IMM_CONSISTENT_WIDER that has one; if none is within the
+    widest, the one nearest 1. Returns the bank (modes, lower, upper, p_stay, rate_tau_s, rate_share) and
+    every candidate (first element 1 = consistent at the tolerance used, 0 = not). Maximum likelihood alone prefers
     wide banks whose modes' spread inflates the mixture's S; the consistency alone does not tell the rate
     models apart (docs/tuning.md). Deterministic."""
-    cands: list[IMMCandidate] = []
+    fits = []
     for tau, share in IMM_RATES:
         for lo, hi in IMM_Q_RANGES:
             for p in IMM_P_STAY:
                 m, ll = imm_fit(segments, q, r, dt, (modes, lo, hi, p, tau, share))
-                ok = int(abs(math.log(m)) <= math.log1p(IMM_CONSISTENT))
-                cands.append((ok, float(lo), float(hi), float(p), float(tau), float(share), m, ll))
+                fits.append((float(lo), float(hi), float(p), float(tau), float(share), m, ll))
+    tol = next((t for t in (IMM_CONSISTENT, *IMM_CONSISTENT_WIDER)
+                if any(abs(math.log(f[5])) <= math.log1p(t) for f in fits)), 0.0)
+    cands: list[IMMCandidate] = [(int(tol > 0.0 and abs(math.log(f[5])) <= math.log1p(tol)), *f) for f in fits]
     consistent = [c for c in cands if c[0]]
     best = (max(consistent, key=lambda c: c[7]) if consistent else min(cands, key=lambda c: abs(math.log(c[6]))))
     return (int(modes), best[1], best[2], best[3], best[4], best[5]), tuple(cands)

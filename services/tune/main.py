@@ -1,7 +1,7 @@
 """``exo tune``: gains from data.
 
-    exo tune kalman REC.mcap [--model paper|per_cuff|wrench] [--r-model diagonal|sensor] [--q-adapt-tau S]
-                    [--order 1|2] [--imm MODES] [--ml] [--arm right] [--out FILE.toml] [--json]
+    exo tune kalman REC.mcap [REC2.mcap ...] [--model paper|per_cuff|wrench] [--r-model diagonal|sensor]
+                    [--q-adapt-tau S] [--order 1|2] [--imm MODES] [--ml] [--arm right] [--out FILE.toml] [--json]
     exo tune hyper [--subjects S1,S2] [--holdout S3] [--out FILE.toml] [--seed N] [--state FILE]
                    [--budget N] [--targets 2,5,7] [--settle S] [--repeats K] [--pd | --no-pd] [--json]
 
@@ -30,6 +30,7 @@ from services.tune.kalman import (
     AXES,
     CHANNELS,
     IMM_CONSISTENT,
+    IMM_CONSISTENT_WIDER,
     NIS_GOAL,
     WRENCH_CHANNELS,
     FilterCheck,
@@ -42,7 +43,9 @@ from services.tune.kalman import (
 def add_args(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="what", metavar="WHAT", required=True)
     k = sub.add_parser("kalman", help="identify scheme B's Q and R from a recording (ALS)")
-    k.add_argument("recording", help="an MCAP recording with exo/{arm}/sensors")
+    k.add_argument("recording", nargs="+",
+                   help="MCAP recordings with exo/{arm}/sensors (several: their segments are pooled; the same arm "
+                        "and loop rate; the 'before' values are the first recording's config)")
     k.add_argument("--model", choices=KALMAN_MODELS, default="paper",
                    help="scheme B model to tune: paper (eq. 8-17, Q 7 + R 15), per_cuff (Q 15 + R 15) or wrench "
                         "(state = the sensors' wrenches, Q 18 + sensor noise 18); the last two are beyond the paper "
@@ -198,9 +201,10 @@ def print_sensor_space(t: SensorTuning | WrenchTuning, injected: np.ndarray | No
     if isinstance(t, WrenchTuning) and t.after_adaptive is not None and t.q_adapt is not None:
         rows.append((f"after, adaptive Q (τ {t.q_adapt[0]:g} s)", t.after_adaptive))
     if isinstance(t, WrenchTuning) and t.after_imm is not None and t.imm is not None:
+        wider = ", ".join(f"{x:.0%}" for x in IMM_CONSISTENT_WIDER)
         ti = Table(title=f"IMM bank of {t.imm[0]} modes per candidate: mean NIS / dof, consistent within "
-                         f"{IMM_CONSISTENT:.0%} of 1, and log-likelihood of the innovations, nats (chosen: the most "
-                         "likely consistent bank)")
+                         f"{IMM_CONSISTENT:.0%} of 1 (or {wider} if none is), and log-likelihood of the innovations, "
+                         "nats (chosen: the most likely consistent bank)")
         for col in ("consistent", "rate τ s, share", "q range", "p_stay", "mean NIS / dof", "log-likelihood", "chosen"):
             ti.add_column(col, justify="right")
         for stage, lo, hi, p, tau, share, m, ll in t.imm_candidates:
@@ -284,15 +288,20 @@ def run_kalman(args: argparse.Namespace) -> int:
                 raise ExoError("--imm and --q-adapt-tau are two answers to one problem: choose one")
             if not 2 <= args.imm <= IMM_MODES_MAX:
                 raise ExoError(f"--imm {args.imm}: the number of modes must be in [2, {IMM_MODES_MAX}] (0 = none)")
-        c = contributions(args.recording, args.arm)
+        cs = [contributions(path, args.arm) for path in args.recording]
+        c = cs[0]
+        for other, path in zip(cs[1:], args.recording[1:], strict=True):
+            if other.arm != c.arm or other.dt != c.dt:
+                raise ExoError(f"recording {path!r}: arm {other.arm}, Δt {other.dt:g} s differs from the first "
+                               f"recording's arm {c.arm}, Δt {c.dt:g} s: pool recordings of one arm and loop rate")
         cfg = c.cfg
         r0 = np.concatenate([cfg[f"estimator.kalman.r_{s}"] for s in SENSORS])
+        injected, injected_sigma = _pooled_injection(cs)
         t: KalmanTuning | SensorTuning | WrenchTuning
         if args.model == "paper":
-            t = tune_kalman(c.segments(), c.dt, cfg["estimator.kalman.q"], r0)
+            t = tune_kalman([z for x in cs for z in x.segments()], c.dt, cfg["estimator.kalman.q"], r0)
         elif args.model == "wrench":
-            sl = c.slices()
-            assert c.wrench is not None and c.jac is not None
+            assert all(x.wrench is not None and x.jac is not None for x in cs)
             key = "q_wrench_rate" if args.order == 2 else "q_wrench"
             q0 = np.concatenate([cfg[f"estimator.kalman.{key}_{s}"] for s in SENSORS])
             sig0 = np.stack([cfg[f"estimator.kalman.sensor_noise_{s}"] for s in SENSORS])
@@ -300,38 +309,55 @@ def run_kalman(args: argparse.Namespace) -> int:
             if args.q_adapt_tau > 0.0:
                 lo, hi = (float(v) for v in cfg["estimator.kalman.q_adapt_bounds"])
                 adapt = (float(args.q_adapt_tau), lo, hi)
-            calib = [c.wrench[s] for s in c.calibration_slices()]
-            t = tune_wrench([c.wrench[s] for s in sl], [c.jac[s] for s in sl], c.dt, q0, sig0, adapt, args.order,
-                            noise_segments=calib, imm_modes=args.imm)
+            calib = [x.wrench[s] for x in cs for s in x.calibration_slices()]  # type: ignore[index]
+            t = tune_wrench([x.wrench[s] for x in cs for s in x.slices()],  # type: ignore[index]
+                            [x.jac[s] for x in cs for s in x.slices()], c.dt, q0, sig0,  # type: ignore[index]
+                            adapt, args.order, noise_segments=calib, imm_modes=args.imm)
         else:
             q0 = np.concatenate([cfg[f"estimator.kalman.q_{s}"] for s in SENSORS])
             if args.r_model == "sensor":
-                sl = c.slices()
-                assert c.wrench is not None and c.jac is not None
-                t = tune_sensor([c.z[s] for s in sl], [c.wrench[s] for s in sl], [c.jac[s] for s in sl], c.dt,
+                assert all(x.wrench is not None and x.jac is not None for x in cs)
+                t = tune_sensor([x.z[s] for x in cs for s in x.slices()],
+                                [x.wrench[s] for x in cs for s in x.slices()],  # type: ignore[index]
+                                [x.jac[s] for x in cs for s in x.slices()], c.dt,  # type: ignore[index]
                                 q0, r0, ml=args.ml)
             else:
-                t = tune_per_cuff(c.segments(), c.dt, q0, r0)
+                t = tune_per_cuff([z for x in cs for z in x.segments()], c.dt, q0, r0)
     except ExoError as e:
         console.print(f"[red]exo tune kalman:[/] {e}", soft_wrap=True)
         return 2
     if isinstance(t, KalmanTuning):
         if args.json:
-            print(json.dumps(kalman_dict(t, c.injected), indent=1))
+            print(json.dumps(kalman_dict(t, injected), indent=1))
         else:
-            print_kalman(t, c.injected, console)
+            print_kalman(t, injected, console)
             print(t.toml())
     elif args.json:
-        print(json.dumps(sensor_space_dict(t, c.injected, c.injected_sigma), indent=1))
+        print(json.dumps(sensor_space_dict(t, injected, injected_sigma), indent=1))
     else:
-        print_sensor_space(t, c.injected, c.injected_sigma, console)
+        print_sensor_space(t, injected, injected_sigma, console)
         print(t.toml())
     if args.out:
         Path(args.out).write_text(t.toml())
         console.print(f"wrote {args.out}")
-    console.print(f"arm {c.arm}: {t.n_samples} usable samples ({c.n_held} held, {c.n_flagged} flagged left out); "
+    held, flagged = sum(x.n_held for x in cs), sum(x.n_flagged for x in cs)
+    of = f" from {len(cs)} recordings" if len(cs) > 1 else ""
+    console.print(f"arm {c.arm}: {t.n_samples} usable samples{of} ({held} held, {flagged} flagged left out); "
                   f"{time.monotonic() - t0:.1f} s")
     return 0
+
+
+def _pooled_injection(cs: list) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The simulator's injected noise of pooled recordings (mapped contributions weighted by each recording's
+    usable samples, and the per-axis std), or None when a recording is not simulated or they differ."""
+    if any(x.injected is None or x.injected_sigma is None for x in cs):
+        return None, None
+    sig = cs[0].injected_sigma
+    if any(not np.array_equal(x.injected_sigma, sig) for x in cs[1:]):
+        return None, None
+    w = np.array([float(x.usable.sum()) for x in cs])
+    mapped = sum(wi * x.injected for wi, x in zip(w, cs, strict=True)) / w.sum()
+    return np.asarray(mapped), sig
 
 
 def run(args: argparse.Namespace) -> int:

@@ -281,9 +281,9 @@ def test_liveliness_only_once_every_component_is_wired(session_factory):
         assert alive() == set()
         h.ready()
         want = {keys.alive(ARM, "estimator"), keys.alive(ARM, "reference")}
-        for _ in range(100):
-            if alive() == want:
-                break
+        deadline = time.monotonic() + 30.0  # bounded: the remote session's route may take a while under load
+        while alive() != want and time.monotonic() < deadline:
+            time.sleep(0.05)  # a polling interval between queries, not a synchronisation
         assert alive() == want
     finally:
         h.close()

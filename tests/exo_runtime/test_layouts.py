@@ -52,18 +52,15 @@ def dep():
     return load_config("deploy/config/default.toml")
 
 
-def _first_admittance(modes: dict[str, list[str]]) -> dict[str, int]:
-    return {a: m.index("admittance") if "admittance" in m else -1 for a, m in modes.items()}
-
-
 def test_separate_and_composed_give_bit_identical_torques_and_references(session_factory, dep):
     # The re-arm (an EStop on its own key) races the sensor samples through the router: under load it
-    # has been seen to land up to 3 cycles late, in either layout. What is compared here is the
-    # computation, so a pair whose arming cycles differ is run again (bounded); any other difference fails.
+    # has been seen to land up to 3 cycles late, in either layout, and on a machine loaded past its cores
+    # a late cycle can trip a hold in one run and not the other. What is compared here is the
+    # computation, so a pair whose modes differ is run again (bounded); a difference that persists fails.
     for _attempt in range(4):
         separate, modes_s = _run(session_factory, dep, [[EstimatorComponent], [ReferenceComponent]])
         composed, modes_c = _run(session_factory, dep, [[EstimatorComponent, ReferenceComponent]])
-        if _first_admittance(modes_s) == _first_admittance(modes_c):
+        if modes_s == modes_c:
             break
     for a in ARMS:  # name the first cycle where the layouts part (a failure must be diagnosable)
         diff = [k for k, (x, y) in enumerate(zip(modes_s[a], modes_c[a], strict=True)) if x != y]

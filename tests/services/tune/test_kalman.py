@@ -83,12 +83,12 @@ def test_linear_model_rejects_nothing_silently():
 SIG = 0.15 * np.array([1, 1, 1, 0.05, 0.05, 0.05])  # the simulator's default sensor noise (sim.sensor_noise)
 
 
-def _recording(path, seconds: float, flags: int = 0, sensors: bool = True, seed: int = 1) -> None:
+def _recording(path, seconds: float, flags: int = 0, sensors: bool = True, seed: int = 1, arm: str = "right") -> None:
     """Synthetic recording: the start posture, smooth cuff wrenches plus white noise of the simulator's
     default level (so the injected noise the tuner computes from the default config is the truth)."""
     rng = np.random.default_rng(seed)
     n = int(seconds / DT)
-    q = start_posture("right")
+    q = start_posture(arm)
     with TrialWriter(path, transforms=False) as w:
         for k in range(n):
             t = k * DT
@@ -96,9 +96,9 @@ def _recording(path, seconds: float, flags: int = 0, sensors: bool = True, seed:
             for i, s in enumerate(SENSORS):
                 smooth = np.array([2.0, -1.0, 3.0, 0.1, 0.05, -0.1]) * np.sin(2 * np.pi * (0.3 + 0.1 * i) * t + i)
                 wrench[s] = smooth + SIG * rng.standard_normal(6)
-            msg = SensorSample(arm="right", seq=k, t_ns=int(t * 1e9), q=q, dq=np.zeros(7), wrench=wrench,
+            msg = SensorSample(arm=arm, seq=k, t_ns=int(t * 1e9), q=q, dq=np.zeros(7), wrench=wrench,
                                flags={s: flags for s in SENSORS})
-            key = keys.sensors("right") if sensors else "exo/right/other"
+            key = keys.sensors(arm) if sensors else f"exo/{arm}/other"
             w.write_sample(key, msg.encode(), 1_000_000_000 + int(t * 1e9), msg.t_ns)
 
 
@@ -547,3 +547,45 @@ def test_cli_imm_writes_a_loadable_snippet_and_refuses_what_it_cannot_fit(tmp_pa
                        (("--model", "wrench", "--imm", "99"), "[2, 16]")]:
         rc, _out, err = _run(capsys, str(rec), *argv)
         assert rc == 2 and says in err, (argv, err)
+
+
+def test_cli_pools_several_recordings_and_refuses_two_arms(tmp_path, capsys):
+    a, b, left = tmp_path / "a.mcap", tmp_path / "b.mcap", tmp_path / "left.mcap"
+    _recording(a, 21.0, seed=1)
+    _recording(b, 21.0, seed=2)
+    _recording(left, 21.0, seed=3, arm="left")
+    counts = []
+    for argv in ([str(a)], [str(b)], [str(a), str(b)]):
+        rc, out, err = _run(capsys, *argv, "--model", "wrench", "--json")
+        assert rc == 0, err
+        counts.append(json.loads(out)["n_samples"])
+    assert counts[2] == counts[0] + counts[1] and "from 2 recordings" in err
+    d = json.loads(out)
+    assert d["n_segments"] >= 2
+    assert np.all(np.abs(np.array(d["sensor_noise_over_injected"]) - 1) < 0.2), d["sensor_noise_over_injected"]
+    rc, out2, _err = _run(capsys, str(a), str(b), "--model", "wrench", "--json")
+    assert rc == 0 and json.loads(out2) == d  # deterministic
+    rc, _out, err = _run(capsys, str(a), str(left), "--model", "wrench")
+    assert rc == 2 and "pool recordings of one arm" in err and "left.mcap" in err, err
+
+
+@pytest.mark.parametrize("means, lls, chosen", [
+    ([1.005, 0.995, 1.2], [5.0, 9.0, 99.0], 1),  # the most likely of the banks within 1 %
+    ([1.015, 1.03, 0.985, 1.2], [5.0, 9.0, 7.0, 99.0], 2),  # none within 1 %: the most likely within 2 %
+    ([1.04, 1.3, 0.7], [1.0, 9.0, 9.0], 0),  # none within 2 %: within 5 %
+    ([1.3, 0.8, 1.2], [1.0, 2.0, 3.0], 2),  # none within 5 %: the nearest to 1
+])
+def test_imm_rule_is_the_most_likely_consistent_bank(monkeypatch, means, lls, chosen):
+    """select_imm's rule on known (mean NIS / dof, likelihood) per candidate: consistency first (1 %, then
+    2 %, then 5 %), likelihood among the consistent, the nearest when none is."""
+    from services.tune import kalman as K
+
+    grid = [(float(i), 0.0) for i in range(len(means))]  # one candidate per rate entry (tau = index)
+    monkeypatch.setattr(K, "IMM_RATES", tuple((0.0, 0.0) if i == 0 else (0.01 * i, 0.5) for i, _ in enumerate(grid)))
+    monkeypatch.setattr(K, "IMM_Q_RANGES", ((0.01, 10.0),))
+    monkeypatch.setattr(K, "IMM_P_STAY", (0.97,))
+    table = {K.IMM_RATES[i]: (m, ll) for i, (m, ll) in enumerate(zip(means, lls, strict=True))}
+    monkeypatch.setattr(K, "imm_fit", lambda segments, q, r, dt, imm: table[(imm[4], imm[5])])
+    imm, cands = K.select_imm([np.zeros((10, 18))], np.ones(18), np.ones(18), DT, 6)
+    assert imm == (6, 0.01, 10.0, 0.97, *K.IMM_RATES[chosen])
+    assert [c[6] for c in cands] == means and [c[7] for c in cands] == lls
