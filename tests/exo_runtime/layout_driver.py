@@ -3,9 +3,10 @@
 :class:`SimDriver` plays sensor_io for the given arms with the simulated arm and person of
 ``exo_sim`` in lockstep: per cycle k it publishes every arm's ``SensorSample`` seq k, waits (bounded)
 for every arm's reference seq k, and steps the physics with it. It arms at cycle ``arm_at``: the
-re-arm goes out on the same session and priority just before that cycle's samples, and with a client
-session everything goes over its one link to the router, in order, so it lands in that cycle in
-either layout. It cues the person to reach target #1 and come back, and records the raw payloads of
+re-arm goes out before that cycle's samples, which are sent only once every arm's reference Status
+acknowledges the request (``hold``/``arm_requested``), so it lands in that cycle in either layout
+(in one process the e-stop and the samples are separate subscriptions whose callbacks are not
+ordered). It cues the person to reach target #1 and come back, and records the raw payloads of
 ``exo/{arm}/torque`` and ``exo/{arm}/reference`` by seq, as every other process sees them on Zenoh.
 Nothing depends on wall time: the same run gives the same bytes whatever the layout.
 """
@@ -20,7 +21,7 @@ import zenoh
 from exo_sim import SimArm
 from exo_ul8 import keys
 from exo_ul8.config import DeploymentConfig
-from exo_ul8.messages import EStop, JointReference, TorqueEstimate, message_type_for_key
+from exo_ul8.messages import EStop, JointReference, Status, TorqueEstimate, message_type_for_key
 from exo_ul8.protocol import start_posture, target_positions
 
 WAIT_S = 20.0
@@ -42,6 +43,10 @@ class SimDriver:
             for key in (keys.torque(a), keys.reference(a)):
                 self.payloads[key] = {}
                 self.subs.append(session.declare_subscriber(key, lambda s, key=key: self._on(key, s)))
+        self.arm_acked: set[str] = set()
+        for a in arms:
+            self.subs.append(session.declare_subscriber(keys.status(a, "reference"),
+                                                        lambda s, a=a: self._on_status(a, s)))
         self.sims = {a: SimArm(a, dep.arm(a), subject="S1", seed=3) for a in arms}
         for a, sim in self.sims.items():
             sim.reset(start_posture(a))
@@ -52,6 +57,12 @@ class SimDriver:
         with self.cond:
             self.payloads[key][seq] = payload
             self.cond.notify_all()
+
+    def _on_status(self, arm: str, sample: zenoh.Sample) -> None:
+        if Status.decode(sample.payload.to_bytes()).code == "arm_requested":
+            with self.cond:
+                self.arm_acked.add(arm)
+                self.cond.notify_all()
 
     def wait_alive(self, services: tuple[str, ...] = ("estimator", "reference")) -> None:
         """Bounded wait for every service's liveliness token (declared once its subscriptions are in
@@ -73,6 +84,9 @@ class SimDriver:
         for k in range(n):
             if k == arm_at:
                 self.estop_pub.put(EStop(arm="both", seq=k, t_ns=0, engaged=False, source="test").encode())
+                with self.cond:  # bounded: the request is acknowledged before this cycle's samples go out
+                    assert self.cond.wait_for(lambda: set(self.arms) <= self.arm_acked, timeout=WAIT_S), \
+                        f"re-arm not acknowledged: {sorted(set(self.arms) - self.arm_acked)}"
             for a, sim in self.sims.items():
                 if k == reach_at:
                     sim.set_cue(target_positions(a)[1], 1.5, sim.t_ns)

@@ -337,10 +337,20 @@ def test_one_writer_per_key_per_process(session_factory):
 
 
 def test_a_second_instance_of_a_service_for_an_arm_refuses_to_start(host_of, session_factory):
-    host_of(Producer)
     second = Host(session_factory())
+
+    def visible() -> bool:
+        return any(r.ok is not None for r in second.session.liveliness().get(keys.alive(ARM, "estimator"), timeout=1.0))
+
+    # a token of an earlier test's host may still be withdrawing: seeing it would not prove the first
+    # instance below is visible (it was, under load: the check then met neither), so wait for it to go
+    deadline = time.monotonic() + 30.0
+    while visible() and time.monotonic() < deadline:
+        time.sleep(0.05)  # a polling interval between queries, not a synchronisation
+    assert not visible(), "an earlier estimator token never went"
+    host_of(Producer)
     for _ in range(200):  # the first one's token has reached the router (retry until seen, bounded)
-        if any(r.ok is not None for r in second.session.liveliness().get(keys.alive(ARM, "estimator"), timeout=1.0)):
+        if visible():
             break
         time.sleep(0.05)
     else:

@@ -216,6 +216,9 @@ class ArmReference:
         else:
             self.estop = False
             self.arm_requested = True
+            if self.core.state == "hold":  # the operator sees the request acknowledged (an armed arm stays ok)
+                self.set_state(self.arm, "hold", "arm_requested",
+                               "re-arm requested: granted at the next cycle with fresh, unflagged inputs")
 
     def on_mirror(self, m: MirrorTarget) -> None:
         """A MirrorTarget for this arm (already in its joint space); only ``mirror.leader`` may send them."""
