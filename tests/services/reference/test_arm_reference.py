@@ -46,3 +46,24 @@ def test_rearm_after_the_estimator_returns_even_if_torques_arrive_after_their_sa
     modes = [cycle(True) for _ in range(3)]
     assert modes[-1] is not None and modes[-1].mode == "admittance"
     assert np.isfinite(modes[-1].q_ref).all()
+
+
+def test_a_rearm_request_on_a_held_arm_is_acknowledged_in_status_and_moves_nothing():
+    states = []
+    out = []
+    ref = ArmReference("right", load_config().arm("right"), out.append, lambda *a: states.append(a[1:3]), Counter())
+    q = start_posture("right")
+
+    def cycle(seq: int):
+        s = SensorSample(arm="right", seq=seq, t_ns=seq * 10_000_000, q=q)
+        ref.on_torque(TorqueEstimate(arm="right", seq=seq, t_ns=s.t_ns))
+        ref.on_sensors(s)
+        return out[-1]
+
+    assert cycle(0).mode == "hold"
+    ref.on_estop(EStop(arm="right", seq=0, t_ns=0, engaged=False))
+    assert states[-1] == ("hold", "arm_requested") and len(out) == 1  # acknowledged; no reference sent
+    assert cycle(1).mode == "admittance" and states[-1] == ("ok", "armed")  # granted at the next cycle
+    n = len(states)
+    ref.on_estop(EStop(arm="right", seq=0, t_ns=0, engaged=False))  # a release while armed: Status stays ok
+    assert len(states) == n and cycle(2).mode == "admittance"
