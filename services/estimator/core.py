@@ -42,7 +42,8 @@ from exo_ul8 import N_JOINTS, SENSORS
 from exo_ul8.errors import ConfigError, SafetyError
 from exo_ul8.messages import SCHEMES, SensorSample, TorqueEstimate
 from exo_ul8.model import SENSOR_REACH
-from services.estimator.imm import WrenchIMM, check_imm
+from services.estimator.imm import WrenchIMM as WrenchIMM  # the IMM bank, public through this core
+from services.estimator.imm import check_imm
 
 log = logging.getLogger(__name__)
 
@@ -611,10 +612,8 @@ class KalmanEstimator:
         self._P0 = self._initial_P()
         self._initial = None  # recomputed on the next reset()
         if self._imm is not None:
-            self._imm.set_noise(self._q, self._r, self.dt)
-            k = self._k
-            self._load_imm()
-            self._k = k
+            self._imm.set_noise(self._q, self._r, self.dt)  # its estimates and mode probabilities are kept
+            self._P_load = self._P0.copy()
         elif self._adapt is not None:
             self._load_adaptive(np.diag(P_now).copy())
         elif self._sigma is None:

@@ -846,8 +846,8 @@ class WrenchTuning:
     #: seconds of held calibration samples (the loop open) the sensor noise was identified from; 0 = from
     #: the armed samples (the recording had fewer than CALIBRATION_MIN_S of them)
     noise_calibration_s: float = 0.0
-    #: the IMM bank (modes, lower, upper, p_stay, rate_tau_s, rate_share) the snippet enables, chosen by
-    #: covariance matching (:func:`select_imm`), and its filter check, or None; every candidate evaluated
+    #: the IMM bank (modes, lower, upper, p_stay, rate_tau_s, rate_share) the snippet enables, the most
+    #: likely consistent one (:func:`select_imm`), and its filter check, or None; every candidate evaluated
     imm: tuple[int, float, float, float, float, float] | None = None
     after_imm: FilterCheck | None = None
     imm_candidates: tuple[IMMCandidate, ...] = ()
@@ -901,11 +901,10 @@ def imm_fit(segments: Sequence[np.ndarray], q: np.ndarray, r: np.ndarray, dt: fl
     rate_tau_s, rate_share) on the wrenches ``segments`` (N_s, 18), over the samples after each segment's
     burn-in, every segment from eq. 13 at its first sample. The NIS is e^T S^-1 e with the mixture's
     innovation and covariance (:attr:`WrenchIMM.innovation_cov`), the likelihood log Σ_j c̄_j N(e_j; 0, S_j)."""
-    from services.estimator.imm import WrenchIMM
+    from services.estimator.core import WrenchIMM
 
-    ll, nis, n, dof = 0.0, 0.0, 0, 1
+    ll, nis, n = 0.0, 0.0, 0  # n: innovation components summed
     for z in segments:
-        dof = z.shape[1]
         bank = WrenchIMM(q, r, dt, int(imm[0]), imm[1:3], imm[3], imm[4], imm[5])
         bank.reset(z[0])
         for k in range(z.shape[0]):
@@ -914,10 +913,10 @@ def imm_fit(segments: Sequence[np.ndarray], q: np.ndarray, r: np.ndarray, dt: fl
                 ll += bank.log_likelihood
                 e = bank.innovation
                 nis += float(e @ np.linalg.solve(bank.innovation_cov, e))
-                n += 1
+                n += e.size
     if n == 0:
         raise TuningError(f"the IMM bank needs segments longer than the {BURN_SAMPLES}-sample burn-in")
-    return nis / (n * dof), ll
+    return nis / n, ll
 
 
 def select_imm(segments: Sequence[np.ndarray], q: np.ndarray, r: np.ndarray, dt: float, modes: int,
@@ -927,9 +926,9 @@ def select_imm(segments: Sequence[np.ndarray], q: np.ndarray, r: np.ndarray, dt:
     the criterion q itself is chosen by: the lag-0 equation, Mehra 1970), the one of maximum likelihood;
     if none is, the same within the first of IMM_CONSISTENT_WIDER that has one; if none is within the
     widest, the one nearest 1. Returns the bank (modes, lower, upper, p_stay, rate_tau_s, rate_share) and
-    every candidate (first element 1 = consistent at the tolerance used, 0 = not). Maximum likelihood alone prefers
-    wide banks whose modes' spread inflates the mixture's S; the consistency alone does not tell the rate
-    models apart (docs/tuning.md). Deterministic."""
+    every candidate (first element 1 = consistent at the tolerance used, 0 = not). Maximum likelihood
+    alone prefers wide banks whose modes' spread inflates the mixture's S; the consistency alone does not
+    tell the rate models apart (docs/tuning.md). Deterministic."""
     fits = []
     for tau, share in IMM_RATES:
         for lo, hi in IMM_Q_RANGES:
@@ -971,8 +970,8 @@ def tune_wrench(w_segments: Sequence[np.ndarray], jac_segments: Sequence[np.ndar
     a white-noise fit that assumes the noise independent of the signal reads as more noise.
 
     ``imm_modes`` >= 2 (order 1, no adaptive Q): also the IMM bank of that many modes around the tuned q
-    (:class:`services.estimator.imm.WrenchIMM`), its q range and p_stay chosen by maximum likelihood
-    (:func:`select_imm`), and its filter check on the estimator core (``after_imm``)."""
+    (:class:`services.estimator.imm.WrenchIMM`), its rate model, q range and p_stay those of the most likely
+    consistent candidate (:func:`select_imm`), and its filter check on the estimator core (``after_imm``)."""
     if order not in (1, 2):
         raise TuningError(f"wrench_order must be 1 or 2, got {order!r}")
     if imm_modes and (order != 1 or q_adapt is not None or not 2 <= imm_modes <= IMM_MODES_MAX):

@@ -60,9 +60,9 @@ def add_args(p: argparse.ArgumentParser) -> None:
                         "default), 2 = constant rate per axis (q_wrench_rate_*, a white-noise rate derivative)")
     k.add_argument("--imm", type=int, default=0, metavar="MODES",
                    help="wrench, order 1: also fit (and write into the snippet) an interacting-multiple-model bank "
-                        "of MODES random walks around the tuned q (Blom & Bar-Shalom 1988), its q range and p_stay "
-                        "by covariance matching (mean NIS / dof nearest 1; 10 modes is the documented choice); "
-                        "0 = none (default)")
+                        "of MODES random walks around the tuned q (Blom & Bar-Shalom 1988): of 21 candidate rate "
+                        "models and q ranges, the most likely of those whose mean NIS / dof is within 1 % of 1 "
+                        "(10 modes is the documented choice); 0 = none (default)")
     k.add_argument("--ml", action="store_true",
                    help="per_cuff --r-model sensor: refine Σ_s and q by maximum likelihood of the innovations "
                         "(a diagnostic, slow and biased by the random-walk model: docs/tuning.md)")
@@ -297,9 +297,14 @@ def run_kalman(args: argparse.Namespace) -> int:
         cfg = c.cfg
         r0 = np.concatenate([cfg[f"estimator.kalman.r_{s}"] for s in SENSORS])
         injected, injected_sigma = _pooled_injection(cs)
+
+        def pooled(field: str, calibration: bool = False) -> list[np.ndarray]:
+            """The recordings' segments of ``field`` (z, wrench, jac), every recording's in turn."""
+            return [getattr(x, field)[s] for x in cs for s in (x.calibration_slices() if calibration else x.slices())]
+
         t: KalmanTuning | SensorTuning | WrenchTuning
         if args.model == "paper":
-            t = tune_kalman([z for x in cs for z in x.segments()], c.dt, cfg["estimator.kalman.q"], r0)
+            t = tune_kalman(pooled("z"), c.dt, cfg["estimator.kalman.q"], r0)
         elif args.model == "wrench":
             assert all(x.wrench is not None and x.jac is not None for x in cs)
             key = "q_wrench_rate" if args.order == 2 else "q_wrench"
@@ -309,20 +314,15 @@ def run_kalman(args: argparse.Namespace) -> int:
             if args.q_adapt_tau > 0.0:
                 lo, hi = (float(v) for v in cfg["estimator.kalman.q_adapt_bounds"])
                 adapt = (float(args.q_adapt_tau), lo, hi)
-            calib = [x.wrench[s] for x in cs for s in x.calibration_slices()]  # type: ignore[index]
-            t = tune_wrench([x.wrench[s] for x in cs for s in x.slices()],  # type: ignore[index]
-                            [x.jac[s] for x in cs for s in x.slices()], c.dt, q0, sig0,  # type: ignore[index]
-                            adapt, args.order, noise_segments=calib, imm_modes=args.imm)
+            t = tune_wrench(pooled("wrench"), pooled("jac"), c.dt, q0, sig0, adapt, args.order,
+                            noise_segments=pooled("wrench", calibration=True), imm_modes=args.imm)
         else:
             q0 = np.concatenate([cfg[f"estimator.kalman.q_{s}"] for s in SENSORS])
             if args.r_model == "sensor":
                 assert all(x.wrench is not None and x.jac is not None for x in cs)
-                t = tune_sensor([x.z[s] for x in cs for s in x.slices()],
-                                [x.wrench[s] for x in cs for s in x.slices()],  # type: ignore[index]
-                                [x.jac[s] for x in cs for s in x.slices()], c.dt,  # type: ignore[index]
-                                q0, r0, ml=args.ml)
+                t = tune_sensor(pooled("z"), pooled("wrench"), pooled("jac"), c.dt, q0, r0, ml=args.ml)
             else:
-                t = tune_per_cuff([z for x in cs for z in x.segments()], c.dt, q0, r0)
+                t = tune_per_cuff(pooled("z"), c.dt, q0, r0)
     except ExoError as e:
         console.print(f"[red]exo tune kalman:[/] {e}", soft_wrap=True)
         return 2

@@ -108,6 +108,18 @@ def _run(capsys, *argv) -> tuple[int, str, str]:
     return rc, out.out, out.err
 
 
+def _snippet_run(tmp_path, capsys, rec, *argv) -> tuple[dict, object]:
+    """``exo tune kalman REC ARGV --json --out F.toml``: its JSON, and the snippet loaded as the right arm's config."""
+    import tomllib
+
+    from exo_ul8.config import parse_config
+
+    out_toml = tmp_path / "snippet.toml"
+    rc, out, err = _run(capsys, str(rec), *argv, "--json", "--out", str(out_toml))
+    assert rc == 0, err
+    return json.loads(out), parse_config(tomllib.loads(out_toml.read_text()), str(out_toml)).arm("right")
+
+
 def test_cli_recovers_the_injected_noise_and_is_deterministic(tmp_path, capsys):
     rec = tmp_path / "rec.mcap"
     _recording(rec, 24.0)
@@ -206,20 +218,12 @@ def test_per_cuff_snippet_loads_as_config():
 
 
 def test_cli_per_cuff_recovers_the_injected_noise_and_writes_a_loadable_snippet(tmp_path, capsys):
-    import tomllib
-
-    from exo_ul8.config import parse_config
-
     rec = tmp_path / "rec.mcap"
     _recording(rec, 24.0)
-    out_toml = tmp_path / "pc.toml"
-    rc, out, err = _run(capsys, str(rec), "--model", "per_cuff", "--json", "--out", str(out_toml))
-    assert rc == 0, err
-    d = json.loads(out)
+    d, cfg = _snippet_run(tmp_path, capsys, rec, "--model", "per_cuff")
     assert d["model"] == "per_cuff" and set(d["q"]) == {"upper", "forearm", "handle"}
     ratio = np.array(d["r_sensor_over_injected"])
     assert np.all(np.abs(ratio - 1) < 0.25), ratio
-    cfg = parse_config(tomllib.loads(out_toml.read_text()), str(out_toml)).arm("right")
     assert cfg["estimator.kalman.model"] == "per_cuff"
     np.testing.assert_allclose(cfg["estimator.kalman.q_handle"], d["q"]["handle"], rtol=1e-5)
 
@@ -280,21 +284,12 @@ def test_wrench_tuning_recovers_a_known_sensor_noise_per_axis_and_through_jt():
 
 
 def test_cli_wrench_recovers_the_injected_noise(tmp_path, capsys):
-    import tomllib
-
-    from exo_ul8.config import parse_config
-
     rec = tmp_path / "rec.mcap"
     _recording(rec, 21.0)
-    out_toml = tmp_path / "w.toml"
-    rc, out, err = _run(capsys, str(rec), "--model", "wrench", "--q-adapt-tau", "0.5", "--json", "--out",
-                        str(out_toml))
-    assert rc == 0, err
-    d = json.loads(out)
+    d, cfg = _snippet_run(tmp_path, capsys, rec, "--model", "wrench", "--q-adapt-tau", "0.5")
     assert np.all(np.abs(np.array(d["sensor_noise_over_injected"]) - 1) < 0.25), d["sensor_noise_over_injected"]
     assert np.all(np.abs(np.array(d["r_mapped_over_injected"]) - 1) < 0.25), d["r_mapped_over_injected"]
     assert d["after_adaptive"]["n_windows"] > 0 and d["q_adapt"] == [0.5, 0.1, 10.0]
-    cfg = parse_config(tomllib.loads(out_toml.read_text()), str(out_toml)).arm("right")
     assert cfg["estimator.kalman.model"] == "wrench" and cfg["estimator.kalman.q_adapt_tau_s"] == 0.5
 
 
@@ -370,19 +365,11 @@ def test_order_2_tuning_recovers_q_rate_and_r_of_a_known_integrated_random_walk(
 
 
 def test_cli_order_2_writes_a_loadable_snippet_and_refuses_other_models(tmp_path, capsys):
-    import tomllib
-
-    from exo_ul8.config import parse_config
-
     rec = tmp_path / "rec.mcap"
     _recording(rec, 21.0)
-    out_toml = tmp_path / "w2.toml"
-    rc, out, err = _run(capsys, str(rec), "--model", "wrench", "--order", "2", "--json", "--out", str(out_toml))
-    assert rc == 0, err
-    d = json.loads(out)
+    d, cfg = _snippet_run(tmp_path, capsys, rec, "--model", "wrench", "--order", "2")
     assert d["wrench_order"] == 2 and d["after_order1"]["n_windows"] > 0 and len(d["q_order1"]) == 18
     assert np.all(np.abs(np.array(d["sensor_noise_over_injected"]) - 1) < 0.25)
-    cfg = parse_config(tomllib.loads(out_toml.read_text()), str(out_toml)).arm("right")
     assert cfg["estimator.kalman.model"] == "wrench" and cfg["estimator.kalman.wrench_order"] == 2
     np.testing.assert_allclose(np.concatenate([cfg[f"estimator.kalman.q_wrench_rate_{s}"] for s in SENSORS]),
                                d["q"], rtol=1e-5)
@@ -521,18 +508,10 @@ def test_imm_bank_fits_a_force_that_switches_between_rest_and_reach():
 
 
 def test_cli_imm_writes_a_loadable_snippet_and_refuses_what_it_cannot_fit(tmp_path, capsys):
-    import tomllib
-
-    from exo_ul8.config import parse_config
-
     rec = tmp_path / "rec.mcap"
     _recording(rec, 21.0)
-    out_toml = tmp_path / "imm.toml"
-    rc, out, err = _run(capsys, str(rec), "--model", "wrench", "--imm", "4", "--json", "--out", str(out_toml))
-    assert rc == 0, err
-    d = json.loads(out)
+    d, cfg = _snippet_run(tmp_path, capsys, rec, "--model", "wrench", "--imm", "4")
     assert d["imm"]["modes"] == 4 and d["after_imm"]["n_windows"] > 0 and len(d["imm_candidates"]) == 21
-    cfg = parse_config(tomllib.loads(out_toml.read_text()), str(out_toml)).arm("right")
     assert cfg["estimator.kalman.imm_modes"] == 4
     assert list(cfg["estimator.kalman.imm_q_range"]) == d["imm"]["q_range"]
     assert cfg["estimator.kalman.imm_p_stay"] == d["imm"]["p_stay"]
