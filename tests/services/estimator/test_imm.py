@@ -240,3 +240,30 @@ def test_apply_config_switches_the_bank_and_retunes_it_bumplessly():
     assert est.kalman.imm == (8, 0.01, 10.0, 0.99, 0.0, 0.0) and est.kalman.steps == 0
     est.apply_config(_imm_cfg(**{"estimator.kalman.imm_rate_tau_s": 0.045, "estimator.kalman.imm_rate_share": 0.6}))
     assert est.kalman.imm == (8, 0.01, 10.0, 0.97, 0.045, 0.6) and est.kalman.steps == 0
+
+
+@pytest.mark.parametrize("bounds", [
+    {},  # the defaults
+    {"estimator.kalman.imm_modes": 16, "estimator.kalman.imm_q_range": [1e-4, 1e4],
+     "estimator.kalman.imm_p_stay": 0.9999, "estimator.kalman.imm_rate_tau_s": 1.0,
+     "estimator.kalman.imm_rate_share": 0.99},  # every imm_* key at its upper bound
+    {"estimator.kalman.imm_modes": 2, "estimator.kalman.imm_p_stay": 0.5, "estimator.kalman.imm_rate_tau_s": 1e-9,
+     "estimator.kalman.imm_rate_share": 1e-9},  # at (or next to) the lower ones
+])
+def test_reset_returns_to_a_fresh_filter_and_bounds_stay_finite(bounds):
+    """After any history, Estimator.reset() (eq. 13) gives the same bits as a new Estimator, at the config's
+    bounds too; a sample whose seq and time jump far ahead is just another sample to the estimator (the
+    reference and sensor_io hold on it) and leaves Γ̂ finite."""
+    cfg = _imm_cfg(**bounds)
+    model = ArmModel.load("right")
+    used = Estimator(cfg, model)
+    samples = _samples(80, 9)
+    for smp in samples:
+        used.step(smp)
+    far = samples[-1]
+    far.seq, far.t_ns = far.seq + 10**9, far.t_ns + 10**18
+    assert np.all(np.isfinite(used.step(far).gamma))
+    used.reset()
+    fresh = Estimator(cfg, model)
+    for smp in _samples(40, 10):
+        assert np.array_equal(used.step(smp).gamma, fresh.step(smp).gamma)

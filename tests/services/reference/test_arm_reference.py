@@ -3,6 +3,7 @@
 from collections import Counter
 
 import numpy as np
+import pytest
 
 from exo_ul8.config import load_config
 from exo_ul8.messages import EStop, SensorSample, TorqueEstimate
@@ -67,3 +68,45 @@ def test_a_rearm_request_on_a_held_arm_is_acknowledged_in_status_and_moves_nothi
     n = len(states)
     ref.on_estop(EStop(arm="right", seq=0, t_ns=0, engaged=False))  # a release while armed: Status stays ok
     assert len(states) == n and cycle(2).mode == "admittance"
+
+
+def _status_rig():
+    states, out = [], []
+    ref = ArmReference("right", load_config().arm("right"), out.append, lambda *a: states.append(a[1:3]), Counter())
+    q = start_posture("right")
+
+    def cycle(seq: int, run: int = 7, t_ns: int | None = None):
+        t = seq * 10_000_000 if t_ns is None else t_ns
+        ref.on_torque(TorqueEstimate(arm="right", seq=seq, t_ns=t, run=3))
+        ref.on_sensors(SensorSample(arm="right", seq=seq, t_ns=t, q=q, run=run))
+        return out[-1]
+
+    return ref, states, cycle
+
+
+#: after five cycles of run 7 (seq 0-4, t_ns = seq x 10 ms): the samples that follow, as (seq, run, t_ns)
+#: of the event and of the cycles after it (the same stream goes on)
+EVENTS = {
+    "sensor_io restarted": lambda k: (5 + k, 8, (5 + k) * 10_000_000),
+    "seq far ahead": lambda k: (10**9 + k, 7, (5 + k) * 10_000_000),
+    "seq behind": lambda k: (2, 7, 50_000_000) if k == 0 else (4 + k, 7, (4 + k) * 10_000_000),
+    "time far ahead": lambda k: (5 + k, 7, 10**18 + k * 10_000_000),
+}
+
+
+@pytest.mark.parametrize("event", sorted(EVENTS))
+def test_a_pending_rearm_does_not_arm_across_a_restart_or_a_jump(event):
+    """A release acknowledged on a held arm (hold/arm_requested), then sensor_io restarts or one valid sample
+    carries a seq or time far ahead or behind: the request is refused, the arm stays held on every later
+    cycle of that stream, and only a new explicit release arms it."""
+    ref, states, cycle = _status_rig()
+    for k in range(5):
+        assert cycle(k).mode == "hold"
+    ref.on_estop(EStop(arm="right", seq=0, t_ns=0, engaged=False))
+    assert states[-1] == ("hold", "arm_requested")
+    stream = EVENTS[event]
+    refs = [cycle(*stream(k)) for k in range(6)]
+    assert all(r.mode == "hold" for r in refs) and states[-1] == ("hold", "arm_refused")
+    ref.on_estop(EStop(arm="right", seq=0, t_ns=0, engaged=False))
+    assert states[-1] == ("hold", "arm_requested")
+    assert cycle(*stream(6)).mode == "admittance" and states[-1] == ("ok", "armed")
