@@ -14,7 +14,9 @@ Per arm and per cycle ``seq``: the torque estimate of ``seq`` is joined with the
 
 and, not a latch: no sensor sample for :data:`NO_INPUT_TIMEOUT_S` (wall clock) while armed makes the
 Status say ``hold``/``no_input`` until the next sample: it never says ``ok/armed`` while no reference
-is produced. Live config changes may only make safety stricter (``ArmConfig.with_live_changes``);
+is produced. A re-arm request that no cycle consumed within :data:`ARM_REQUEST_TIMEOUT_S` (wall clock)
+is forgotten (``hold``/``arm_expired``): an old release never arms a sensor_io that comes up later.
+Live config changes may only make safety stricter (``ArmConfig.with_live_changes``);
 loosening needs the config file and a restart.
 
 The join, watchdog and hold latch per arm are :class:`services.reference.core.arm.ArmReference`
@@ -56,6 +58,9 @@ from services.reference.core.arm import ArmReference
 log = logging.getLogger(__name__)
 #: an armed arm without a sensor sample for this long (wall clock, s) shows hold/no_input
 NO_INPUT_TIMEOUT_S = 1.0
+#: a re-arm request (``EStop(engaged=False)``) that no cycle consumed within this long (wall clock, s)
+#: is forgotten (hold/arm_expired): the operator releases again
+ARM_REQUEST_TIMEOUT_S = 2.0
 
 
 class ReferenceComponent(Component):
@@ -73,6 +78,7 @@ class ReferenceComponent(Component):
         self._peer_subs: set[str] = set()
         self.outs: dict[str, Output] = {}
         self._last_input: dict[str, float] = {arm: time.monotonic() for arm in cfgs}
+        self._arm_request_at: dict[str, float] = {}  # wall clock (monotonic s) of each arm's pending release
         self._stop = threading.Event()
         self._watch: threading.Thread | None = None
         for arm, cfg in cfgs.items():
@@ -93,15 +99,29 @@ class ReferenceComponent(Component):
         self._watch.start()
 
     def _watch_inputs(self) -> None:
-        """An armed arm whose sensor samples stopped (sensor_io dead, network down) says hold/no_input:
-        it must not keep saying ok/armed while it produces no reference."""
         while not self._stop.wait(0.1):
-            now = time.monotonic()
-            with self.lock:
-                for arm, a in self.arms.items():
-                    idle = now - self._last_input[arm]
-                    if idle > NO_INPUT_TIMEOUT_S and a.core.state != "hold" and not a.idle:
-                        a.on_input_timeout(f"no sensor sample on {keys.sensors(arm)} for {idle:.1f} s")
+            self.check_inputs(time.monotonic())
+
+    def check_inputs(self, now: float) -> None:
+        """The wall-clock checks, every 0.1 s (``now``: monotonic s). An armed arm whose sensor samples
+        stopped (sensor_io dead, network down) says hold/no_input: it must not keep saying ok/armed
+        while it produces no reference. A re-arm request that no cycle consumed within
+        :data:`ARM_REQUEST_TIMEOUT_S` is forgotten (hold/arm_expired): sensor_io started or resumed
+        later must not arm on an old release."""
+        with self.lock:
+            for arm, a in self.arms.items():
+                idle = now - self._last_input[arm]
+                if idle > NO_INPUT_TIMEOUT_S and a.core.state != "hold" and not a.idle:
+                    a.on_input_timeout(f"no sensor sample on {keys.sensors(arm)} for {idle:.1f} s")
+                if not a.arm_requested:
+                    self._arm_request_at.pop(arm, None)
+                    continue
+                at = self._arm_request_at.setdefault(arm, now)
+                if now - at > ARM_REQUEST_TIMEOUT_S:
+                    self._arm_request_at.pop(arm, None)
+                    a.on_arm_request_timeout(
+                        f"re-arm request expired: no cycle within {ARM_REQUEST_TIMEOUT_S:.1f} s of the release "
+                        f"(no sensor sample and torque on {keys.sensors(arm)} / {keys.torque(arm)}); release again")
 
     def close(self) -> None:
         self._stop.set()
@@ -146,9 +166,14 @@ class ReferenceComponent(Component):
         return wrapped
 
     def _on_estop(self, e: EStop) -> None:
+        now = time.monotonic()
         for arm, a in self.arms.items():
             if e.arm in (arm, "both"):
                 a.on_estop(e)
+                if a.arm_requested:
+                    self._arm_request_at[arm] = now  # a repeated release renews the request
+                else:
+                    self._arm_request_at.pop(arm, None)
 
     def change(self, arm: str, changes: dict) -> dict:
         flat = restrict_changes(changes, ("reference.", "limits.", "comfort.", "watchdog.", "safety.", "mirror."),

@@ -145,6 +145,17 @@ class ArmReference:
             self._set_state_out(self.arm, "hold", "no_input", detail)
             self.idle = True
 
+    def on_arm_request_timeout(self, detail: str) -> None:
+        """A re-arm request that no cycle consumed in time (wall clock, judged by the service) is
+        forgotten: a release is an operator's act of now, never granted minutes later when samples
+        (re)appear. A held arm shows ``hold``/``arm_expired``; an armed arm stays as it is."""
+        if not self.arm_requested:
+            return
+        self.arm_requested = False
+        self.counters["arm_requests_expired"] += 1
+        if self.core.state == "hold":
+            self.set_state(self.arm, "hold", "arm_expired", detail)
+
     # ---- inputs
     def on_sensors(self, s: SensorSample) -> None:
         if self.idle:

@@ -1,11 +1,13 @@
 """The reference component on a host, fed directly by stand-in components of the same process (so every
 cycle runs synchronously in the publishing call): a bug in its handler faults it, its last word is a
 hold reference at the measured pose for the cycle it had not answered, and then it says nothing more;
-the sensor_io component latches hold on every arm when one of its handlers has a bug."""
+the sensor_io component latches hold on every arm when one of its handlers has a bug; a re-arm request
+that no cycle consumed in time expires."""
 
 from __future__ import annotations
 
 import argparse
+import time
 
 import numpy as np
 import pytest
@@ -15,7 +17,7 @@ from exo_ul8 import keys
 from exo_ul8.config import load_config
 from exo_ul8.messages import Cue, EStop, JointReference, SensorSample, TorqueEstimate
 from exo_ul8.protocol import start_posture, target_positions
-from services.reference.component import ReferenceComponent
+from services.reference.component import ARM_REQUEST_TIMEOUT_S, ReferenceComponent
 from services.sensor_io.component import SensorIOComponent
 
 ARM = "right"
@@ -121,3 +123,37 @@ def test_a_bug_in_a_sensor_io_handler_latches_hold_on_every_arm(host, dep):
     op.estop.put(EStop(arm="both", seq=2, t_ns=0, engaged=False, source="test"))  # a re-arm does not reach it
     assert all(lp.estop for lp in sio.loops.values())
     assert {ch.state[a][:2] for a in ("right", "left")} == {("fault", "handler_error")}
+
+
+def test_a_rearm_request_no_cycle_consumed_expires_and_a_later_first_sample_does_not_arm(host, dep):
+    """A release while no sensor_io runs (or it is paused): after ARM_REQUEST_TIMEOUT_S of wall clock the
+    request is forgotten (hold/arm_expired, counted); sensor_io's first samples then stay in hold; only a new
+    release arms. Before the timeout the request stands."""
+    ns = argparse.Namespace()
+    io, est, op = (host.add(c, dep, [ARM], ns) for c in (FakeIO, FakeEstimator, FakeOperator))
+    ref = host.add(ReferenceComponent, dep, [ARM], ns)
+    host.ready(exclusive_wait_s=0.0)
+    ch = host.components["reference"]
+    q = start_posture(ARM)
+    t_before = time.monotonic()
+    op.estop.put(EStop(arm="both", seq=0, t_ns=0, engaged=False, source="test"))
+    assert ch.state[ARM][:2] == ("hold", "arm_requested")
+    ref.check_inputs(t_before + ARM_REQUEST_TIMEOUT_S / 2)  # not yet: the request was made after t_before
+    assert ref.arms[ARM].arm_requested and ch.state[ARM][:2] == ("hold", "arm_requested")
+    ref.check_inputs(time.monotonic() + ARM_REQUEST_TIMEOUT_S + 0.1)
+    assert not ref.arms[ARM].arm_requested
+    assert ch.state[ARM][:2] == ("hold", "arm_expired") and "release again" in ch.state[ARM][2]
+    assert ch.counters["arm_requests_expired"] == 1
+    for k in range(5):  # sensor_io comes up now: its first samples do not arm on the old release
+        _cycle(io, est, k, q)
+    assert [io.refs[k].mode for k in range(5)] == ["hold"] * 5
+    op.estop.put(EStop(arm="both", seq=1, t_ns=0, engaged=False, source="test"))
+    _cycle(io, est, 5, q)
+    assert io.refs[5].mode == "admittance" and ch.state[ARM][:2] == ("ok", "armed")
+    # a release while armed that no cycle consumes: forgotten, the arm stays as it is
+    op.estop.put(EStop(arm="both", seq=2, t_ns=0, engaged=False, source="test"))
+    ref.check_inputs(time.monotonic() + ARM_REQUEST_TIMEOUT_S + 0.1)  # (also past NO_INPUT_TIMEOUT_S)
+    assert ch.counters["arm_requests_expired"] == 2 and ref.arms[ARM].core.state != "hold"
+    assert ch.state[ARM][:2] == ("hold", "no_input")  # not arm_expired: the arm is armed, only idle
+    _cycle(io, est, 6, q)
+    assert io.refs[6].mode == "admittance" and ch.state[ARM][:2] == ("ok", "armed")
