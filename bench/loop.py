@@ -69,7 +69,8 @@ from exo_ul8.config import load_config  # noqa: E402
 from exo_ul8.messages import EStop, JointReference, SensorSample  # noqa: E402
 from exo_ul8.protocol import start_posture  # noqa: E402
 from services.sensor_io.backend import Backend  # noqa: E402
-from services.sensor_io.component import ArmLoop  # noqa: E402
+from services.sensor_io.component import ArmLoop, arm_phase  # noqa: E402
+from services.sensor_io.pacing import SharedAnchor  # noqa: E402
 from services.sensor_io.sim.backend import SimBackend  # noqa: E402
 
 WARMUP_S = 2.0  #: arming and warm-up before the measured window (s)
@@ -209,8 +210,10 @@ def bench_sensor_io(endpoint: str, cfg_path: str, dt: float, arms: Sequence[tupl
     host = Host(zenoh.open(zenoh_config(mode="peer", connect=[endpoint])))
     node = host.port("sensor_io", [a for a, *_ in arms])
     loops: list[ArmLoop] = []
+    anchor = SharedAnchor()  # one timeline for the arms, as sensor_io's component gives its loops
     for arm, base, loop_cls, rec in arms:
-        loops.append(loop_cls(node, timed(base)(arm, dep.arm(arm), rec=rec), speed=1.0, ref_timeout_s=dt))
+        loops.append(loop_cls(node, timed(base)(arm, dep.arm(arm), rec=rec), speed=1.0, ref_timeout_s=dt,
+                              anchor=anchor, phase=arm_phase(arm, [a[0] for a in arms], dep.arm(arm))))
     node.on_estop(lambda e: [lp.on_estop(e) for lp in loops])  # the re-arm reaches sensor_io's guard too
     args = argparse.Namespace(config=cfg_path, out=str(out_mcap), meta=None, rx=None, view=False,
                               hosted=("sensor_io", *hosted))

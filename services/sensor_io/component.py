@@ -42,7 +42,7 @@ from exo_ul8.errors import ConfigError, ExoError
 from exo_ul8.messages import Cue, EStop, GroundTruth, JointReference, SensorSample
 from services.sensor_io.backend import Backend, BackendStatus, create_backend
 from services.sensor_io.guard import GuardLimits, ReferenceGuard
-from services.sensor_io.pacing import Pacer
+from services.sensor_io.pacing import Pacer, SampleSchedule, SharedAnchor
 
 log = logging.getLogger(__name__)
 SIM_LOCKSTEP_TIMEOUT_S = 0.25
@@ -95,11 +95,21 @@ def parse_tare(arm: str, flat: dict[str, Any]) -> TareRequest | None:
     return TareRequest(sensors, n)
 
 
+def arm_phase(arm: str, arms: list[str], cfg: ArmConfig) -> float:
+    """The phase (fraction of a period) of ``arm``'s cycle on the timeline it shares with the other arm
+    of this process: the mirror leader (``mirror.leader``) at 0, the other at one half; one arm alone at 0."""
+    return 0.3 if len(arms) > 1 and arm != cfg["mirror.leader"] else 0.0
+
+
 class ArmLoop:
     """One arm's cycle: read -> publish -> wait reference -> write."""
 
-    def __init__(self, host: ComponentHost, backend: Backend, speed: float, ref_timeout_s: float | None = None):
+    def __init__(self, host: ComponentHost, backend: Backend, speed: float, ref_timeout_s: float | None = None,
+                 anchor: SharedAnchor | None = None, phase: float = 0.0):
         self.node, self.backend, self.speed = host, backend, speed
+        #: the wall-clock anchor shared with the process's other arm loops (unpaced backends: one timeline)
+        #: and this loop's phase on it (a fraction of a period)
+        self.anchor, self.phase = anchor, float(phase)
         self.arm = backend.arm
         self.pub = host.writes(keys.sensors(self.arm), SensorSample)
         self.truth_pub: Output | None = None  # exo/{arm}/truth, declared at the first GroundTruth (sim backend only)
@@ -289,8 +299,10 @@ class ArmLoop:
         b = self.backend
         guard = self.guard
         pacer = Pacer(spin_s=float(b.cfg["realtime.spin_us"]) * 1e-6)  # in this thread: its timer slack
-        wall0_ns = time.monotonic_ns()
-        t0_ns = None
+        period_ns = int(b.cfg.dt / self.speed * 1e9) if self.speed > 0 else 0
+        schedule = (SampleSchedule(period_ns, self.speed, self.anchor, phase_ns=int(self.phase * period_ns))
+                    if not b.paced and self.speed > 0 else None)
+        late = jumps = 0
         n = 0
         while not stop.is_set():
             self.cycle_ns = time.monotonic_ns()
@@ -310,8 +322,6 @@ class ArmLoop:
                     self.in_operation = False
                     self.cycle_ns = time.monotonic_ns()
             sample = b.read()
-            if t0_ns is None:
-                t0_ns = sample.t_ns
             with self.cond:
                 self.cur_seq, self.current = sample.seq, None
                 self.ref_deadline = deadline = time.perf_counter() + self._timeout()
@@ -359,22 +369,18 @@ class ArmLoop:
                 b.write(d.q_cmd, np.zeros(7), True)
             self.holding = not d.move
             n += 1
-            if not b.paced and self.speed > 0:
-                # pace sample time against the wall clock: absolute deadline = anchor + Δt_sample / speed
-                # (monotonic ns; a late wake-up never shifts the next deadline). More than a period behind
-                # is a missed cycle; then (or if sample time ever jumps) re-anchor, so one stall counts once
-                # and a clock jump can never make the loop sleep for long
-                target_ns = wall0_ns + int((sample.t_ns - t0_ns) / self.speed)
-                delay_ns = target_ns - time.monotonic_ns()
-                period_ns = int(b.cfg.dt / self.speed * 1e9)
-                if 0 < delay_ns <= 2 * period_ns:
+            if schedule is not None:
+                # pace sample time against the wall clock (SampleSchedule: absolute deadlines on one timeline
+                # for both arms; a stall is caught up, a long one re-anchors, a jump re-anchors)
+                target_ns = schedule.after(sample.t_ns, time.monotonic_ns())
+                if schedule.late != late:
+                    self.node.counters["late_cycles"] += schedule.late - late
+                    late = schedule.late
+                if schedule.jumps != jumps:
+                    self.node.counters["clock_jumps"] += schedule.jumps - jumps
+                    jumps = schedule.jumps
+                if target_ns is not None:
                     pacer.sleep_until(target_ns, stop)
-                elif not -period_ns <= delay_ns <= 0:
-                    if delay_ns < -period_ns:
-                        self.node.counters["late_cycles"] += 1
-                    else:
-                        self.node.counters["clock_jumps"] += 1
-                    wall0_ns, t0_ns = time.monotonic_ns(), sample.t_ns
 
     def _wait_reference(self, seq: int, deadline: float) -> JointReference | None:
         """The reference answering sample ``seq`` (the first one the guard's stream check let through, in
@@ -427,11 +433,12 @@ class SensorIOComponent(Component):
         self.threads: list[threading.Thread] = []
         speed = float(getattr(args, "speed", 1.0))
         backend_opt = getattr(args, "backend", None)
+        anchor = SharedAnchor()  # simulated / replayed arms: one timeline, so their samples of one instant agree
         for arm in arms:
             cfg = dep.arm(arm)
             name = backend_opt or cfg["sensor_io.backend"]
             backend = create_backend(name, arm, cfg, **backend_options(name, speed, getattr(args, "replay_file", None)))
-            self.loops[arm] = ArmLoop(host, backend, speed)
+            self.loops[arm] = ArmLoop(host, backend, speed, anchor=anchor, phase=arm_phase(arm, arms, cfg))
             host.serve_config(arm, self.loops[arm].config_dict, self.loops[arm].on_config_change)
         host.reads(keys.CUE, Cue, self._on_cue)
         host.on_estop(self._on_estop)

@@ -8,7 +8,7 @@ import time
 import pytest
 
 from services.sensor_io import pacing
-from services.sensor_io.pacing import Pacer
+from services.sensor_io.pacing import Pacer, SampleSchedule, SharedAnchor
 
 
 @pytest.mark.parametrize("spin_s", [0.0, 2e-4])
@@ -60,3 +60,85 @@ def test_timer_slack_is_settable_on_linux():
         pytest.skip("prctl is Linux only")
     assert pacing.set_timer_slack_ns(1) is True
     assert Pacer().precise
+
+
+# ---- SampleSchedule: the wall-clock schedule of unpaced backends (sim, replay), on an injected clock
+
+MS = 1_000_000
+P = 10 * MS  # 100 Hz
+
+
+def _run(sched: SampleSchedule, t0_wall: int, cycle_ns: list[int]) -> tuple[list[int], list[int | None]]:
+    """Cycles of the given wall durations; each ends, then sleeps to the returned deadline (as the loop
+    does). Returns the wall read time of every sample and the deadlines."""
+    now, reads, deadlines = t0_wall, [], []
+    for k, d in enumerate(cycle_ns):
+        reads.append(now)
+        now += d
+        dl = sched.after(k * P, now)
+        deadlines.append(dl)
+        if dl is not None:
+            now = max(now, dl)
+    return reads, deadlines
+
+
+def test_on_time_cycles_sleep_to_absolute_deadlines_that_a_late_wakeup_never_shifts():
+    s = SampleSchedule(P, 1.0)
+    _, dls = _run(s, 0, [MS] * 5)  # anchored at the end of the first cycle (1 ms)
+    assert dls[1:] == [MS + k * P for k in range(1, 5)]
+    assert s.late == 0 and s.jumps == 0
+
+
+def test_a_stall_is_counted_once_and_caught_up_so_sample_time_keeps_to_the_wall_clock():
+    s = SampleSchedule(P, 1.0)
+    cycles = [MS] * 5 + [55 * MS] + [MS] * 12  # a 55 ms stall in cycle 5: 5 periods behind
+    reads, dls = _run(s, 0, cycles)
+    assert s.late == 1  # one stall, one count
+    assert dls[5:10] == [None] * 5  # the cycles after the stall run at once...
+    assert dls[-1] == MS + (len(cycles) - 1) * P  # ...until the loop is on its original timeline again
+    assert reads[-1] == MS + (len(cycles) - 2) * P  # sample k read at the due time of sample k - 1, as before
+
+
+def test_a_stall_longer_than_the_catch_up_bound_re_anchors_instead_of_bursting():
+    s = SampleSchedule(P, 1.0, catch_up_s=0.1)
+    reads, dls = _run(s, 0, [MS] * 3 + [300 * MS] + [MS] * 4)
+    assert s.late == 1 and dls[3] is None
+    assert dls[4] == reads[4] + P  # re-anchored at the stalled cycle's end: paced again from there, no burst
+    assert all(d is not None for d in dls[4:])
+
+
+def test_sample_time_ahead_of_the_wall_clock_re_anchors_as_a_jump():
+    s = SampleSchedule(P, 1.0)
+    assert s.after(0, 0) is None  # the first sample anchors the schedule
+    assert s.after(P, MS) == P
+    assert s.after(10**12, 2 * MS) is None and s.jumps == 1  # no sleep of 1000 s
+    assert s.after(10**12 + P, 3 * MS) == 2 * MS + P
+
+
+def test_two_arms_share_one_timeline_and_the_second_runs_at_its_phase():
+    anchor = SharedAnchor()
+    lead = SampleSchedule(P, 1.0, anchor)
+    follow = SampleSchedule(P, 1.0, anchor, phase_ns=3 * MS)
+    assert lead.after(0, 100) is None
+    assert follow.after(0, 100 + 7 * MS) is None  # started 7 ms later: within a period, at once
+    for k in range(1, 4):  # the samples of one sample time are due at the same instant plus the phase
+        assert lead.after(k * P, 100 + k * P - 5 * MS) == 100 + k * P
+        assert follow.after(k * P, 100 + k * P - 5 * MS) == 100 + k * P + 3 * MS
+
+
+def test_speed_scales_the_schedule():
+    s = SampleSchedule(P // 4, 4.0)
+    assert s.after(0, 0) is None
+    assert s.after(P, MS) == P // 4
+
+
+def test_the_mirror_leader_runs_at_phase_zero_and_the_other_arm_later():
+    from exo_ul8.config import load_config
+    from services.sensor_io.component import arm_phase
+
+    cfg = load_config(None)
+    leader = cfg.arm("right")["mirror.leader"]
+    other = "left" if leader == "right" else "right"
+    assert arm_phase(leader, ["right", "left"], cfg.arm(leader)) == 0.0
+    assert 0.0 < arm_phase(other, ["right", "left"], cfg.arm(other)) < 1.0
+    assert arm_phase(other, [other], cfg.arm(other)) == 0.0  # one arm alone: nothing to offset
