@@ -95,10 +95,22 @@ def parse_tare(arm: str, flat: dict[str, Any]) -> TareRequest | None:
     return TareRequest(sensors, n)
 
 
-def arm_phase(arm: str, arms: list[str], cfg: ArmConfig) -> float:
+#: the offset of the second arm's cycle after the mirror leader's: this fraction of a period, at most
+#: ARM_PHASE_MAX_S: more than one arm's chain in one process (estimator, reference, mirror: 0.15-0.3 ms
+#: warm at 1 kHz on the 2-core machine, up to ~1 ms cold at 100 Hz), so the follower's sample finds the
+#: leader's target of the same sample time
+ARM_PHASE = 0.3
+ARM_PHASE_MAX_S = 1e-3
+
+
+def arm_phase(arm: str, arms: list[str], cfg: ArmConfig, speed: float = 1.0) -> float:
     """The phase (fraction of a period) of ``arm``'s cycle on the timeline it shares with the other arm
-    of this process: the mirror leader (``mirror.leader``) at 0, the other at one half; one arm alone at 0."""
-    return 0.3 if len(arms) > 1 and arm != cfg["mirror.leader"] else 0.0
+    of this process: the mirror leader (``mirror.leader``) at 0, the other :data:`ARM_PHASE` of a period
+    later, at most :data:`ARM_PHASE_MAX_S` (wall clock at ``speed``); one arm alone at 0."""
+    if len(arms) < 2 or arm == cfg["mirror.leader"]:
+        return 0.0
+    period_s = cfg.dt / speed if speed > 0 else cfg.dt
+    return min(ARM_PHASE, ARM_PHASE_MAX_S / period_s)
 
 
 class ArmLoop:
@@ -438,7 +450,7 @@ class SensorIOComponent(Component):
             cfg = dep.arm(arm)
             name = backend_opt or cfg["sensor_io.backend"]
             backend = create_backend(name, arm, cfg, **backend_options(name, speed, getattr(args, "replay_file", None)))
-            self.loops[arm] = ArmLoop(host, backend, speed, anchor=anchor, phase=arm_phase(arm, arms, cfg))
+            self.loops[arm] = ArmLoop(host, backend, speed, anchor=anchor, phase=arm_phase(arm, arms, cfg, speed))
             host.serve_config(arm, self.loops[arm].config_dict, self.loops[arm].on_config_change)
         host.reads(keys.CUE, Cue, self._on_cue)
         host.on_estop(self._on_estop)

@@ -140,5 +140,7 @@ def test_the_mirror_leader_runs_at_phase_zero_and_the_other_arm_later():
     leader = cfg.arm("right")["mirror.leader"]
     other = "left" if leader == "right" else "right"
     assert arm_phase(leader, ["right", "left"], cfg.arm(leader)) == 0.0
-    assert 0.0 < arm_phase(other, ["right", "left"], cfg.arm(other)) < 1.0
+    dt = cfg.arm(other).dt  # 10 ms
+    assert arm_phase(other, ["right", "left"], cfg.arm(other)) * dt == pytest.approx(1e-3)  # capped at 1 ms
+    assert arm_phase(other, ["right", "left"], cfg.arm(other), speed=10.0) == pytest.approx(0.3)  # 0.3 of 1 ms
     assert arm_phase(other, [other], cfg.arm(other)) == 0.0  # one arm alone: nothing to offset
