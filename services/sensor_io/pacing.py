@@ -98,18 +98,23 @@ class Pacer:
 
 
 #: an unpaced backend's loop (sim, replay) up to this far behind its schedule (wall clock, s) runs its next
-#: cycles at once until it is on time again; further behind (a long stall) it re-anchors its schedule
-CATCH_UP_S = 0.25
+#: cycles at once until it is on time again; further behind (a longer stall) the whole timeline slips
+CATCH_UP_S = 0.02
+#: a loop whose first sample is due this far from now on the shared timeline (the other arm's sample clock
+#: started elsewhere, e.g. replayed recordings) anchors on its own
+START_MISMATCH_NS = 1_000_000_000
 
 
 class SharedAnchor:
-    """The wall-clock anchor of the first sample of any arm loop of one sensor_io process: (monotonic ns
-    when it was taken, that sample's t_ns). Shared, the two arms' samples of one sample time are due at
-    one wall-clock instant (mirror mode joins the arms in sample time)."""
+    """The timeline of the arm loops of one sensor_io process: the wall-clock anchor of the first sample
+    of any of them (monotonic ns when it was taken, that sample's t_ns) and a slip (ns) that every loop
+    adds, so the two arms' samples of one sample time stay due at one wall-clock instant (mirror mode
+    joins the arms in sample time) whichever arm stalled."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._anchor: tuple[int, int] | None = None
+        self.slip_ns = 0  #: how much later than the anchor says the timeline now runs (ns)
 
     def take(self, t_ns: int, now_ns: int) -> tuple[int, int]:
         """The anchor (wall ns, sample t_ns); the first call sets it to (``now_ns``, ``t_ns``)."""
@@ -118,47 +123,65 @@ class SharedAnchor:
                 self._anchor = (now_ns, t_ns)
             return self._anchor
 
+    def slip(self, ns: int) -> None:
+        """Every loop's schedule runs ``ns`` later from now on (a loop stalled longer than CATCH_UP_S)."""
+        with self._lock:
+            self.slip_ns += int(ns)
+
 
 class SampleSchedule:
     """When an unpaced backend's next cycle is due: sample time ``t`` (ns) maps to the wall time
-    ``wall0 + (t - t0) / speed`` (monotonic ns). :meth:`after` is called after each cycle with its
-    sample's t_ns and returns the deadline to sleep until before the next read, or None to read at once.
+    ``wall0 + slip + phase + (t - t0) / speed`` (monotonic ns) on a timeline shared by the process's arm
+    loops (:class:`SharedAnchor`; without one, the loop's own). :meth:`after` is called after each cycle
+    with its sample's t_ns and returns the deadline to sleep until before the next read, or None to read
+    at once.
 
-    - Ahead by at most two periods: sleep until the sample's due time (an absolute deadline: a late
-      wake-up never shifts the next one).
+    - Due later: sleep until the sample's due time (an absolute deadline: a late wake-up never shifts
+      the next one).
     - Behind by more than one period (a stall: counted once in :attr:`late`): no sleep, so the loop
-      catches up with the wall clock in cycles run at once, and both arms stay on one timeline. Behind
-      by more than :data:`CATCH_UP_S`: re-anchor at this sample instead (the loop's sample time then
-      lags the wall clock for good; it never runs a long burst).
-    - ``phase_ns`` offsets this loop on the shared timeline: sensor_io reads the mirror leader's arm at
-      phase 0 and the other half a period later, so in one process the two arms' cycles do not start
-      at the same instant (and the follower's sample finds the leader's target of the same sample time).
-    - Ahead by more than two periods (sample time jumped, e.g. a replayed gap or a reset): re-anchor,
-      counted in :attr:`jumps`, so a clock jump never makes the loop sleep for long."""
+      catches up in cycles run at once. Behind by more than ``catch_up_s`` (:data:`CATCH_UP_S`): the
+      whole timeline slips by the lateness, so the other arm waits as long and the two arms' sample clocks
+      never drift apart (before, each loop re-anchored on its own and the arms drifted by their stalls).
+    - ``phase_ns`` offsets this loop on the timeline: sensor_io reads the mirror leader's arm at phase 0
+      and the other arm a little later, so in one process the two arms' cycles do not start at the same
+      instant and the follower's sample finds the leader's target of the same sample time.
+    - A sample time that steps back, or ahead by more than two periods (a replayed gap, a reset): this
+      loop alone re-anchors there, counted in :attr:`jumps`, so a jump never makes the loop sleep long."""
 
     def __init__(self, period_ns: int, speed: float, anchor: SharedAnchor | None = None,
                  catch_up_s: float = CATCH_UP_S, phase_ns: int = 0):
         self.period_ns, self.speed = int(period_ns), float(speed)
         self.phase_ns = int(phase_ns)  #: this loop's offset on the shared timeline (wall ns, < one period)
-        self.catch_up_ns = int(catch_up_s * 1e9)
-        self._shared = anchor
+        self.catch_up_ns = max(self.period_ns, int(catch_up_s * 1e9))
+        self._shared = anchor if anchor is not None else SharedAnchor()
+        self._step_max_ns = 2 * self.period_ns * self.speed  # a sample-time step beyond this is a jump
         self.wall0_ns: int | None = None
         self.t0_ns = 0
+        self.own_ns = 0  #: this loop's own re-anchoring after sample-time jumps (ns)
+        self._t_prev: int | None = None
         self.behind = False
         self.late = 0   #: stalls: cycles that found the loop more than one period behind (once per stall)
-        self.jumps = 0  #: re-anchors on a sample time ahead of the wall clock by more than two periods
+        self.jumps = 0  #: re-anchors on a sample time that stepped back or far ahead
+
+    def _due(self, t_ns: int) -> int:
+        assert self.wall0_ns is not None
+        return (self.wall0_ns + self._shared.slip_ns + self.own_ns + self.phase_ns
+                + int((t_ns - self.t0_ns) / self.speed))
 
     def after(self, t_ns: int, now_ns: int) -> int | None:
         """The monotonic ns to sleep until after the cycle of the sample at ``t_ns`` (or None: at once)."""
         if self.wall0_ns is None:
-            self.wall0_ns, self.t0_ns = (self._shared.take(t_ns, now_ns) if self._shared is not None
-                                         else (now_ns, t_ns))
-        target = self.wall0_ns + self.phase_ns + int((t_ns - self.t0_ns) / self.speed)
-        delay = target - now_ns
-        if delay > 2 * self.period_ns:
+            self.wall0_ns, self.t0_ns = self._shared.take(t_ns, now_ns)
+            if abs(self._due(t_ns) - now_ns) > START_MISMATCH_NS:  # another time base than the other arm's
+                self.own_ns = now_ns - self._due(t_ns)
+        prev, self._t_prev = self._t_prev, t_ns
+        if prev is not None and not 0 <= t_ns - prev <= self._step_max_ns:
             self.jumps += 1
-            self.wall0_ns, self.t0_ns, self.behind = now_ns - self.phase_ns, t_ns, False
+            self.own_ns += now_ns - self._due(t_ns)
+            self.behind = False
             return None
+        target = self._due(t_ns)
+        delay = target - now_ns
         if delay > 0:
             self.behind = False
             return target
@@ -169,5 +192,6 @@ class SampleSchedule:
             self.late += 1
             self.behind = True
         if delay < -self.catch_up_ns:
-            self.wall0_ns, self.t0_ns, self.behind = now_ns - self.phase_ns, t_ns, False
+            self._shared.slip(-delay)
+            self.behind = False
         return None

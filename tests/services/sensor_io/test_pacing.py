@@ -89,30 +89,38 @@ def test_on_time_cycles_sleep_to_absolute_deadlines_that_a_late_wakeup_never_shi
     assert s.late == 0 and s.jumps == 0
 
 
-def test_a_stall_is_counted_once_and_caught_up_so_sample_time_keeps_to_the_wall_clock():
-    s = SampleSchedule(P, 1.0)
-    cycles = [MS] * 5 + [55 * MS] + [MS] * 12  # a 55 ms stall in cycle 5: 5 periods behind
+def test_a_short_stall_is_counted_once_and_caught_up_so_sample_time_keeps_to_the_wall_clock():
+    s = SampleSchedule(P, 1.0)  # catch-up bound CATCH_UP_S = 20 ms: two periods at 100 Hz
+    cycles = [MS] * 5 + [25 * MS] + [MS] * 6  # a 25 ms cycle 5: 15 ms behind its due time
     reads, dls = _run(s, 0, cycles)
     assert s.late == 1  # one stall, one count
-    assert dls[5:10] == [None] * 5  # the cycles after the stall run at once...
-    assert dls[-1] == MS + (len(cycles) - 1) * P  # ...until the loop is on its original timeline again
-    assert reads[-1] == MS + (len(cycles) - 2) * P  # sample k read at the due time of sample k - 1, as before
+    assert dls[5] is None  # the cycle after the stall runs at once...
+    assert dls[-1] == MS + (len(cycles) - 1) * P  # ...and the loop is back on its original timeline
+    assert reads[-1] == MS + (len(cycles) - 2) * P  # sample k read at the due time of sample k - 1
 
 
-def test_a_stall_longer_than_the_catch_up_bound_re_anchors_instead_of_bursting():
-    s = SampleSchedule(P, 1.0, catch_up_s=0.1)
-    reads, dls = _run(s, 0, [MS] * 3 + [300 * MS] + [MS] * 4)
-    assert s.late == 1 and dls[3] is None
-    assert dls[4] == reads[4] + P  # re-anchored at the stalled cycle's end: paced again from there, no burst
-    assert all(d is not None for d in dls[4:])
+def test_a_longer_stall_slips_the_shared_timeline_so_the_other_arm_waits_as_long():
+    anchor = SharedAnchor()
+    a, b = SampleSchedule(P, 1.0, anchor), SampleSchedule(P, 1.0, anchor)
+    assert a.after(0, 0) is None and b.after(0, 0) is None
+    assert a.after(P, MS) == P and b.after(P, MS) == P
+    assert a.after(2 * P, 2 * P + 300 * MS) is None  # arm a stalled 300 ms: no burst of 30 cycles
+    assert a.late == 1 and anchor.slip_ns == 300 * MS
+    assert a.after(3 * P, 2 * P + 301 * MS) == 3 * P + 300 * MS  # paced again, from where it is
+    assert b.after(2 * P, 2 * P + MS) == 2 * P + 300 * MS  # arm b waits: one sample clock for both
+    assert b.late == 0 and b.jumps == 0
 
 
-def test_sample_time_ahead_of_the_wall_clock_re_anchors_as_a_jump():
-    s = SampleSchedule(P, 1.0)
-    assert s.after(0, 0) is None  # the first sample anchors the schedule
+def test_a_sample_time_jump_re_anchors_that_loop_alone():
+    anchor = SharedAnchor()
+    s, other = SampleSchedule(P, 1.0, anchor), SampleSchedule(P, 1.0, anchor)
+    assert s.after(0, 0) is None and other.after(0, 0) is None
     assert s.after(P, MS) == P
-    assert s.after(10**12, 2 * MS) is None and s.jumps == 1  # no sleep of 1000 s
+    assert s.after(10**12, 2 * MS) is None and s.jumps == 1  # far ahead: no sleep of 1000 s
     assert s.after(10**12 + P, 3 * MS) == 2 * MS + P
+    assert s.after(5 * P, 4 * MS) is None and s.jumps == 2  # back (a reset): re-anchored, not "behind"
+    assert s.late == 0 and anchor.slip_ns == 0
+    assert other.after(P, MS) == P  # the other arm's schedule is unchanged
 
 
 def test_two_arms_share_one_timeline_and_the_second_runs_at_its_phase():
