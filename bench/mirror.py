@@ -8,10 +8,9 @@ estimator, reference, mirror and recorder as separate processes (``--arm both`` 
 ``composed-io`` / ``composed-all``: those hosted in the bench process beside sensor_io, and the recorder
 too for ``composed-all``) and the router in its own process. The two arm loops pace on one timeline, as
 sensor_io's do (``services.sensor_io.pacing.SampleSchedule``: one shared anchor, the leader at phase 0 and
-the follower 0.3 of a period later, at most 1 ms; a short stall caught up, a longer one slipping both
-arms), so the arms' sample clocks stay together (the follower takes targets in sample time). The left
-arm leads, the right follows
-(``reference.mode = "mirror"``); the follower's drives are ideal (its next q is its q_ref), the
+the follower 0.3 of a period later, at most 1 ms; a stall slips the timeline of both arms), so the
+arms' sample clocks stay together (the follower takes targets in sample time). The left arm leads, the
+right follows (``reference.mode = "mirror"``); the follower's drives are ideal (its next q is its q_ref), the
 leader's pose is set by the bench.
 
 Which leader sample a follower reference used is read off the reference itself: with

@@ -383,7 +383,7 @@ class ArmLoop:
             n += 1
             if schedule is not None:
                 # pace sample time against the wall clock (SampleSchedule: absolute deadlines on one timeline
-                # for both arms; a stall is caught up, a long one re-anchors, a jump re-anchors)
+                # for both arms; a stall slips it for both, a sample-time jump re-anchors this loop)
                 target_ns = schedule.after(sample.t_ns, time.monotonic_ns())
                 if schedule.late != late:
                     self.node.counters["late_cycles"] += schedule.late - late

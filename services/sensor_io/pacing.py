@@ -97,9 +97,6 @@ class Pacer:
         return True
 
 
-#: an unpaced backend's loop (sim, replay) up to this far behind its schedule (wall clock, s) runs its next
-#: cycles at once until it is on time again; further behind (a longer stall) the whole timeline slips
-CATCH_UP_S = 0.02
 #: a loop whose first sample is due this far from now on the shared timeline (the other arm's sample clock
 #: started elsewhere, e.g. replayed recordings) anchors on its own
 START_MISMATCH_NS = 1_000_000_000
@@ -124,7 +121,7 @@ class SharedAnchor:
             return self._anchor
 
     def slip(self, ns: int) -> None:
-        """Every loop's schedule runs ``ns`` later from now on (a loop stalled longer than CATCH_UP_S)."""
+        """Every loop's schedule runs ``ns`` later from now on (a loop stalled more than a period)."""
         with self._lock:
             self.slip_ns += int(ns)
 
@@ -138,29 +135,27 @@ class SampleSchedule:
 
     - Due later: sleep until the sample's due time (an absolute deadline: a late wake-up never shifts
       the next one).
-    - Behind by more than one period (a stall: counted once in :attr:`late`): no sleep, so the loop
-      catches up in cycles run at once. Behind by more than ``catch_up_s`` (:data:`CATCH_UP_S`): the
-      whole timeline slips by the lateness, so the other arm waits as long and the two arms' sample clocks
-      never drift apart (before, each loop re-anchored on its own and the arms drifted by their stalls).
+    - Behind by at most one period: the next read at once (no sleep), still on the timeline.
+    - Behind by more than one period (a stall, counted in :attr:`late`): the whole timeline slips by the
+      lateness, so the other arm waits as long and the two arms' sample clocks never drift apart (before,
+      each loop re-anchored on its own and the arms drifted apart by their stalls). No burst of cycles
+      to catch up: in one process the arm that catches up would feed the other arm's mirror old samples.
     - ``phase_ns`` offsets this loop on the timeline: sensor_io reads the mirror leader's arm at phase 0
       and the other arm a little later, so in one process the two arms' cycles do not start at the same
       instant and the follower's sample finds the leader's target of the same sample time.
     - A sample time that steps back, or ahead by more than two periods (a replayed gap, a reset): this
       loop alone re-anchors there, counted in :attr:`jumps`, so a jump never makes the loop sleep long."""
 
-    def __init__(self, period_ns: int, speed: float, anchor: SharedAnchor | None = None,
-                 catch_up_s: float = CATCH_UP_S, phase_ns: int = 0):
+    def __init__(self, period_ns: int, speed: float, anchor: SharedAnchor | None = None, phase_ns: int = 0):
         self.period_ns, self.speed = int(period_ns), float(speed)
         self.phase_ns = int(phase_ns)  #: this loop's offset on the shared timeline (wall ns, < one period)
-        self.catch_up_ns = max(self.period_ns, int(catch_up_s * 1e9))
         self._shared = anchor if anchor is not None else SharedAnchor()
         self._step_max_ns = 2 * self.period_ns * self.speed  # a sample-time step beyond this is a jump
         self.wall0_ns: int | None = None
         self.t0_ns = 0
         self.own_ns = 0  #: this loop's own re-anchoring after sample-time jumps (ns)
         self._t_prev: int | None = None
-        self.behind = False
-        self.late = 0   #: stalls: cycles that found the loop more than one period behind (once per stall)
+        self.late = 0   #: stalls: cycles that found the loop more than one period behind (the timeline slipped)
         self.jumps = 0  #: re-anchors on a sample time that stepped back or far ahead
 
     def _due(self, t_ns: int) -> int:
@@ -178,20 +173,12 @@ class SampleSchedule:
         if prev is not None and not 0 <= t_ns - prev <= self._step_max_ns:
             self.jumps += 1
             self.own_ns += now_ns - self._due(t_ns)
-            self.behind = False
             return None
         target = self._due(t_ns)
         delay = target - now_ns
         if delay > 0:
-            self.behind = False
             return target
-        if delay >= -self.period_ns:
-            self.behind = False
-            return None
-        if not self.behind:
+        if delay < -self.period_ns:
             self.late += 1
-            self.behind = True
-        if delay < -self.catch_up_ns:
             self._shared.slip(-delay)
-            self.behind = False
         return None

@@ -89,14 +89,11 @@ def test_on_time_cycles_sleep_to_absolute_deadlines_that_a_late_wakeup_never_shi
     assert s.late == 0 and s.jumps == 0
 
 
-def test_a_short_stall_is_counted_once_and_caught_up_so_sample_time_keeps_to_the_wall_clock():
-    s = SampleSchedule(P, 1.0)  # catch-up bound CATCH_UP_S = 20 ms: two periods at 100 Hz
-    cycles = [MS] * 5 + [25 * MS] + [MS] * 6  # a 25 ms cycle 5: 15 ms behind its due time
-    reads, dls = _run(s, 0, cycles)
-    assert s.late == 1  # one stall, one count
-    assert dls[5] is None  # the cycle after the stall runs at once...
-    assert dls[-1] == MS + (len(cycles) - 1) * P  # ...and the loop is back on its original timeline
-    assert reads[-1] == MS + (len(cycles) - 2) * P  # sample k read at the due time of sample k - 1
+def test_a_late_cycle_within_a_period_reads_at_once_and_stays_on_the_timeline():
+    s = SampleSchedule(P, 1.0)
+    reads, dls = _run(s, 0, [MS] * 5 + [15 * MS] + [MS] * 4)  # cycle 5: 5 ms past its due time
+    assert dls[5] is None and s.late == 0
+    assert dls[-1] == MS + 9 * P  # the original timeline
 
 
 def test_a_longer_stall_slips_the_shared_timeline_so_the_other_arm_waits_as_long():
@@ -104,7 +101,7 @@ def test_a_longer_stall_slips_the_shared_timeline_so_the_other_arm_waits_as_long
     a, b = SampleSchedule(P, 1.0, anchor), SampleSchedule(P, 1.0, anchor)
     assert a.after(0, 0) is None and b.after(0, 0) is None
     assert a.after(P, MS) == P and b.after(P, MS) == P
-    assert a.after(2 * P, 2 * P + 300 * MS) is None  # arm a stalled 300 ms: no burst of 30 cycles
+    assert a.after(2 * P, 2 * P + 300 * MS) is None  # arm a stalled 300 ms: no burst of 29 cycles
     assert a.late == 1 and anchor.slip_ns == 300 * MS
     assert a.after(3 * P, 2 * P + 301 * MS) == 3 * P + 300 * MS  # paced again, from where it is
     assert b.after(2 * P, 2 * P + MS) == 2 * P + 300 * MS  # arm b waits: one sample clock for both
