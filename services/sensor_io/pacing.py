@@ -100,6 +100,9 @@ class Pacer:
 #: a loop whose first sample is due this far from now on the shared timeline (the other arm's sample clock
 #: started elsewhere, e.g. replayed recordings) anchors on its own
 START_MISMATCH_NS = 1_000_000_000
+#: the longest stall (ns) that slips the shared timeline; a loop further behind re-anchors alone, so no
+#: loop ever waits longer than this for the other arm
+SLIP_MAX_NS = 1_000_000_000
 
 
 class SharedAnchor:
@@ -140,6 +143,8 @@ class SampleSchedule:
       lateness, so the other arm waits as long and the two arms' sample clocks never drift apart (before,
       each loop re-anchored on its own and the arms drifted apart by their stalls). No burst of cycles
       to catch up: in one process the arm that catches up would feed the other arm's mirror old samples.
+      A loop more than :data:`SLIP_MAX_NS` behind (a backend call that blocked for seconds) re-anchors
+      alone instead, so the other arm never sleeps longer than that.
     - ``phase_ns`` offsets this loop on the timeline: sensor_io reads the mirror leader's arm at phase 0
       and the other arm a little later, so in one process the two arms' cycles do not start at the same
       instant and the follower's sample finds the leader's target of the same sample time.
@@ -180,5 +185,8 @@ class SampleSchedule:
             return target
         if delay < -self.period_ns:
             self.late += 1
-            self._shared.slip(-delay)
+            if delay < -SLIP_MAX_NS:  # this loop alone stood still for long: it re-anchors, the other never waits long
+                self.own_ns -= delay
+            else:
+                self._shared.slip(-delay)
         return None

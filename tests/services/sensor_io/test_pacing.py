@@ -108,6 +108,16 @@ def test_a_longer_stall_slips_the_shared_timeline_so_the_other_arm_waits_as_long
     assert b.late == 0 and b.jumps == 0
 
 
+def test_a_stall_of_seconds_re_anchors_that_loop_alone_so_the_other_never_waits_long():
+    anchor = SharedAnchor()
+    a, b = SampleSchedule(P, 1.0, anchor), SampleSchedule(P, 1.0, anchor)
+    assert a.after(0, 0) is None and b.after(0, 0) is None
+    assert a.after(P, P + 5_000 * MS) is None  # a backend call of arm a blocked 5 s
+    assert a.late == 1 and anchor.slip_ns == 0
+    assert a.after(2 * P, P + 5_001 * MS) == P + 5_000 * MS + P  # a paced again from where it is
+    assert b.after(P, 2 * MS) == P  # b keeps its own timeline
+
+
 def test_a_sample_time_jump_re_anchors_that_loop_alone():
     anchor = SharedAnchor()
     s, other = SampleSchedule(P, 1.0, anchor), SampleSchedule(P, 1.0, anchor)
