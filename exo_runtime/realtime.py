@@ -27,6 +27,7 @@ import logging
 import os
 import resource
 import sys
+import threading
 from typing import Any
 
 from exo_ul8.config import ArmConfig
@@ -153,3 +154,29 @@ def _mlockall() -> int:
 def apply_from_config(cfg: ArmConfig, service: str) -> dict[str, str]:
     """:func:`effective` then :func:`apply`: what a service calls at start."""
     return apply(effective(cfg), service)
+
+
+#: how much nicer than its process a background thread of a control process runs (the recorder's writer)
+BACKGROUND_NICE_STEP = 10
+
+
+def demote_this_thread(what: str, step: int = BACKGROUND_NICE_STEP) -> str:
+    """Run the calling thread below the control loop: SCHED_OTHER if the process runs SCHED_FIFO or
+    SCHED_RR, and its nice value raised by ``step`` (Linux: per thread). Both are always permitted (a
+    thread may lower its own priority). For the recorder's writer hosted with the loop (composed-all):
+    a chunk close (zstd, CRC, the message index) runs ~2 ms at a time, and a woken arm thread queued
+    behind it on the same core for 1.6 ms while the other core idled (``perf sched timehist``, stop 21).
+    Returns what was done ("nice N" or "skipped: why")."""
+    if not sys.platform.startswith("linux"):
+        return "skipped: per-thread priorities are Linux only"
+    tid = threading.get_native_id()
+    try:
+        if os.sched_getscheduler(tid) in (os.SCHED_FIFO, os.SCHED_RR):
+            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        nice = min(19, os.getpriority(os.PRIO_PROCESS, tid) + int(step))
+        os.setpriority(os.PRIO_PROCESS, tid, nice)
+    except (OSError, AttributeError) as e:
+        log.info("%s: background priority skipped: %s", what, e)
+        return f"skipped: {e}"
+    log.debug("%s: background thread at nice %d", what, nice)
+    return f"nice {nice}"

@@ -31,6 +31,7 @@ from pathlib import Path
 import msgpack
 import zenoh
 
+from exo_runtime import realtime
 from exo_runtime.host import Component, ComponentHost
 from exo_runtime.numerics import METADATA_NAME as NUMERICS
 from exo_runtime.numerics import numerics
@@ -190,6 +191,7 @@ class RecorderComponent(Component):
         """Pop what Zenoh has queued, stamp the receive time, write in batches; idle 2 ms when empty."""
         sub, alive, cue = self._ring, keys.ALIVE_PREFIX, keys.CUE
         assert sub is not None
+        realtime.demote_this_thread("recorder-writer")
         batch: list[tuple[str, bytes, int]] = []
         while True:
             sample = sub.try_recv()
@@ -214,6 +216,7 @@ class RecorderComponent(Component):
                 self.stop.wait(0.002)
 
     def _write_loop(self) -> None:
+        realtime.demote_this_thread("recorder-writer")  # hosted with the loop, it must never keep it waiting
         while not self.stop.is_set():
             self._wake.wait(0.005)
             self._wake.clear()
@@ -233,6 +236,7 @@ class RecorderComponent(Component):
             threading.Thread(target=self.record_live_configs, args=(tag,), daemon=True).start()
 
     def _flush_loop(self) -> None:
+        realtime.demote_this_thread("recorder-flush")
         while not self.stop.wait(0.25):
             try:
                 if self.writer.flush_if_due(time.time_ns()):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import os
 import sys
+import threading
 
 import pytest
 
@@ -117,3 +118,46 @@ def test_switch_interval_is_set_in_this_interpreter_and_refused_out_of_range():
     for bad in (10.0, 2e5):
         with pytest.raises(ConfigError, match=r"realtime\.switch_interval_us"):
             parse_config({"realtime": {"switch_interval_us": bad}})
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread priorities are Linux only")
+def test_a_background_thread_runs_nicer_than_its_process_and_the_rest_of_the_process_is_unchanged():
+    main_tid = threading.get_native_id()
+    before = os.getpriority(os.PRIO_PROCESS, main_tid)
+    seen: dict[str, object] = {}
+
+    def body() -> None:
+        tid = threading.get_native_id()
+        seen["result"] = realtime.demote_this_thread("test-writer")
+        seen["nice"] = os.getpriority(os.PRIO_PROCESS, tid)
+        seen["policy"] = os.sched_getscheduler(tid)
+
+    t = threading.Thread(target=body)
+    t.start()
+    t.join(timeout=10)
+    assert seen["nice"] == min(19, before + realtime.BACKGROUND_NICE_STEP)
+    assert seen["result"] == f"nice {seen['nice']}"
+    assert seen["policy"] == os.SCHED_OTHER
+    assert os.getpriority(os.PRIO_PROCESS, main_tid) == before  # only that thread
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread priorities are Linux only")
+def test_a_background_thread_of_a_fifo_process_drops_to_sched_other():
+    seen: dict[str, object] = {}
+
+    def body() -> None:
+        tid = threading.get_native_id()
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(10))  # as realtime.policy = "fifo" leaves it
+        except PermissionError:
+            seen["skip"] = True
+            return
+        seen["result"] = realtime.demote_this_thread("test-writer")
+        seen["policy"] = os.sched_getscheduler(tid)
+
+    t = threading.Thread(target=body)
+    t.start()
+    t.join(timeout=10)
+    if seen.get("skip"):
+        pytest.skip("SCHED_FIFO not permitted here")
+    assert seen["policy"] == os.SCHED_OTHER and str(seen["result"]).startswith("nice ")
