@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -78,7 +79,7 @@ class ReferenceComponent(Component):
         self._peer_subs: set[str] = set()
         self.outs: dict[str, Output] = {}
         self._last_input: dict[str, float] = {arm: time.monotonic() for arm in cfgs}
-        self._arm_request_at: dict[str, float] = {}  # wall clock (monotonic s) of each arm's pending release
+        self._arm_request_at: dict[str, float] = {}  # wall clock (monotonic s) of each arm's latest release
         self._stop = threading.Event()
         self._watch: threading.Thread | None = None
         for arm, cfg in cfgs.items():
@@ -113,12 +114,8 @@ class ReferenceComponent(Component):
                 idle = now - self._last_input[arm]
                 if idle > NO_INPUT_TIMEOUT_S and a.core.state != "hold" and not a.idle:
                     a.on_input_timeout(f"no sensor sample on {keys.sensors(arm)} for {idle:.1f} s")
-                if not a.arm_requested:
-                    self._arm_request_at.pop(arm, None)
-                    continue
-                at = self._arm_request_at.setdefault(arm, now)
-                if now - at > ARM_REQUEST_TIMEOUT_S:
-                    self._arm_request_at.pop(arm, None)
+                # a request without a recorded release time (never: _on_estop records it) expires at once
+                if a.arm_requested and now - self._arm_request_at.get(arm, -math.inf) > ARM_REQUEST_TIMEOUT_S:
                     a.on_arm_request_timeout(
                         f"re-arm request expired: no cycle within {ARM_REQUEST_TIMEOUT_S:.1f} s of the release "
                         f"(no sensor sample and torque on {keys.sensors(arm)} / {keys.torque(arm)}); release again")

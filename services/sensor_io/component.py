@@ -311,10 +311,11 @@ class ArmLoop:
         b = self.backend
         guard = self.guard
         pacer = Pacer(spin_s=float(b.cfg["realtime.spin_us"]) * 1e-6)  # in this thread: its timer slack
-        period_ns = int(b.cfg.dt / self.speed * 1e9) if self.speed > 0 else 0
-        schedule = (SampleSchedule(period_ns, self.speed, self.anchor, phase_ns=int(self.phase * period_ns))
-                    if not b.paced and self.speed > 0 else None)
-        late = jumps = 0
+        schedule = None
+        if not b.paced and self.speed > 0:
+            period_ns = int(b.cfg.dt / self.speed * 1e9)
+            schedule = SampleSchedule(period_ns, self.speed, self.anchor, phase_ns=int(self.phase * period_ns),
+                                      on_event=self._count)
         n = 0
         while not stop.is_set():
             self.cycle_ns = time.monotonic_ns()
@@ -385,14 +386,11 @@ class ArmLoop:
                 # pace sample time against the wall clock (SampleSchedule: absolute deadlines on one timeline
                 # for both arms; a stall slips it for both, a sample-time jump re-anchors this loop)
                 target_ns = schedule.after(sample.t_ns, time.monotonic_ns())
-                if schedule.late != late:
-                    self.node.counters["late_cycles"] += schedule.late - late
-                    late = schedule.late
-                if schedule.jumps != jumps:
-                    self.node.counters["clock_jumps"] += schedule.jumps - jumps
-                    jumps = schedule.jumps
                 if target_ns is not None:
                     pacer.sleep_until(target_ns, stop)
+
+    def _count(self, name: str) -> None:
+        self.node.counters[name] += 1
 
     def _wait_reference(self, seq: int, deadline: float) -> JointReference | None:
         """The reference answering sample ``seq`` (the first one the guard's stream check let through, in

@@ -24,6 +24,7 @@ import logging
 import sys
 import threading
 import time
+from collections.abc import Callable
 
 log = logging.getLogger(__name__)
 
@@ -151,8 +152,11 @@ class SampleSchedule:
     - A sample time that steps back, or ahead by more than two periods (a replayed gap, a reset): this
       loop alone re-anchors there, counted in :attr:`jumps`, so a jump never makes the loop sleep long."""
 
-    def __init__(self, period_ns: int, speed: float, anchor: SharedAnchor | None = None, phase_ns: int = 0):
+    def __init__(self, period_ns: int, speed: float, anchor: SharedAnchor | None = None, phase_ns: int = 0,
+                 on_event: Callable[[str], None] | None = None):
         self.period_ns, self.speed = int(period_ns), float(speed)
+        #: called with "late_cycles" or "clock_jumps" at each stall or jump (sensor_io counts them in Status)
+        self._on_event = on_event if on_event is not None else (lambda _name: None)
         self.phase_ns = int(phase_ns)  #: this loop's offset on the shared timeline (wall ns, < one period)
         self._shared = anchor if anchor is not None else SharedAnchor()
         self._step_max_ns = 2 * self.period_ns * self.speed  # a sample-time step beyond this is a jump
@@ -177,6 +181,7 @@ class SampleSchedule:
         prev, self._t_prev = self._t_prev, t_ns
         if prev is not None and not 0 <= t_ns - prev <= self._step_max_ns:
             self.jumps += 1
+            self._on_event("clock_jumps")
             self.own_ns += now_ns - self._due(t_ns)
             return None
         target = self._due(t_ns)
@@ -185,6 +190,7 @@ class SampleSchedule:
             return target
         if delay < -self.period_ns:
             self.late += 1
+            self._on_event("late_cycles")
             if delay < -SLIP_MAX_NS:  # this loop alone stood still for long: it re-anchors, the other never waits long
                 self.own_ns -= delay
             else:
