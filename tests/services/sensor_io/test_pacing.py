@@ -118,6 +118,24 @@ def test_a_stall_of_seconds_re_anchors_that_loop_alone_so_the_other_never_waits_
     assert b.after(P, 2 * MS) == P  # b keeps its own timeline
 
 
+def test_an_arm_late_cycle_after_cycle_goes_its_own_way_and_does_not_drag_the_other():
+    """One arm's references stop for a second (network, a dead estimator): each of its simulated cycles
+    waits the lockstep timeout (0.25 s). Only the first stall slips the shared timeline; the others
+    re-anchor that arm alone, so the other arm is not slowed to 4 Hz."""
+    anchor = SharedAnchor()
+    events: list[str] = []
+    a = SampleSchedule(P, 1.0, anchor, on_event=events.append)
+    b = SampleSchedule(P, 1.0, anchor)
+    now = 0
+    assert a.after(0, now) is None and b.after(0, now) is None
+    for k in range(1, 5):  # arm a: four cycles of 250 ms each
+        now += 250 * MS
+        assert a.after(k * P, now) is None
+    assert events == ["late_cycles"] * 4 and a.late == 4
+    assert anchor.slip_ns <= 250 * MS  # the first stall only
+    assert a.after(5 * P, now + MS) == now + P  # arm a paced again from where it is
+
+
 def test_a_sample_time_jump_re_anchors_that_loop_alone():
     anchor = SharedAnchor()
     s, other = SampleSchedule(P, 1.0, anchor), SampleSchedule(P, 1.0, anchor)
