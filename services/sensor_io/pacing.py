@@ -144,9 +144,9 @@ class SampleSchedule:
       lateness, so the other arm waits as long and the two arms' sample clocks never drift apart (before,
       each loop re-anchored on its own and the arms drifted apart by their stalls). No burst of cycles
       to catch up: in one process the arm that catches up would feed the other arm's mirror old samples.
-      A loop late again on its next cycle (its references time out, so each simulated cycle waits the
-      lockstep timeout) or more than :data:`SLIP_MAX_NS` behind (a backend call that blocked for
-      seconds) re-anchors alone instead, so one arm's outage never slows the other arm down.
+      A loop whose consecutive late cycles would slip it by more than :data:`SLIP_MAX_NS` in all (its
+      references time out, so each simulated cycle waits the lockstep timeout; or a backend call blocked
+      for seconds) re-anchors alone instead, so one arm's outage delays the other by at most that.
     - ``phase_ns`` offsets this loop on the timeline: sensor_io reads the mirror leader's arm at phase 0
       and the other arm a little later, so in one process the two arms' cycles do not start at the same
       instant and the follower's sample finds the leader's target of the same sample time.
@@ -166,7 +166,7 @@ class SampleSchedule:
         self.own_ns = 0  #: this loop's own re-anchoring after sample-time jumps (ns)
         self._t_prev: int | None = None
         self.late = 0   #: stalls: cycles that found the loop more than one period behind
-        self._late = False  # the last cycle was one of them
+        self._episode_slip_ns = 0  # how far this loop's current run of late cycles slipped the timeline (ns)
         self.jumps = 0  #: re-anchors on a sample time that stepped back or far ahead
 
     def _due(self, t_ns: int) -> int:
@@ -188,16 +188,17 @@ class SampleSchedule:
             return None
         target = self._due(t_ns)
         delay = target - now_ns
-        if delay > 0:
-            return target
-        was_late, self._late = self._late, delay < -self.period_ns
-        if self._late:
-            self.late += 1
-            self._on_event("late_cycles")
-            if was_late or delay < -SLIP_MAX_NS:
-                # late cycle after cycle (its references time out: each simulated cycle waits the lockstep
-                # timeout), or one very long stall: this loop re-anchors alone, the other arm goes on
-                self.own_ns -= delay
-            else:
-                self._shared.slip(-delay)
+        if delay >= -self.period_ns:  # on time (or within a period): the late episode, if any, is over
+            self._episode_slip_ns = 0
+            return target if delay > 0 else None
+        self.late += 1
+        self._on_event("late_cycles")
+        if self._episode_slip_ns - delay > SLIP_MAX_NS:
+            # late cycle after cycle for more than SLIP_MAX_NS in all (its references time out: each
+            # simulated cycle waits the lockstep timeout), or stood still that long at once: this loop
+            # re-anchors alone, the other arm goes on
+            self.own_ns -= delay
+        else:
+            self._episode_slip_ns -= delay
+            self._shared.slip(-delay)
         return None

@@ -8,7 +8,7 @@ import time
 import pytest
 
 from services.sensor_io import pacing
-from services.sensor_io.pacing import Pacer, SampleSchedule, SharedAnchor
+from services.sensor_io.pacing import SLIP_MAX_NS, Pacer, SampleSchedule, SharedAnchor
 
 
 @pytest.mark.parametrize("spin_s", [0.0, 2e-4])
@@ -118,22 +118,28 @@ def test_a_stall_of_seconds_re_anchors_that_loop_alone_so_the_other_never_waits_
     assert b.after(P, 2 * MS) == P  # b keeps its own timeline
 
 
-def test_an_arm_late_cycle_after_cycle_goes_its_own_way_and_does_not_drag_the_other():
-    """One arm's references stop for a second (network, a dead estimator): each of its simulated cycles
-    waits the lockstep timeout (0.25 s). Only the first stall slips the shared timeline; the others
-    re-anchor that arm alone, so the other arm is not slowed to 4 Hz."""
+def test_an_arm_without_references_delays_the_other_by_at_most_slip_max():
+    """One arm's references stop for 3 s (network, a dead estimator): each of its simulated cycles waits
+    the lockstep timeout (0.25 s). Its consecutive late cycles slip the shared timeline by at most
+    SLIP_MAX_NS in all, then that arm re-anchors alone: the other arm is delayed by at most 1 s, not
+    slowed to 4 Hz for as long as the outage lasts. After it, a single stall slips both arms again."""
     anchor = SharedAnchor()
     events: list[str] = []
     a = SampleSchedule(P, 1.0, anchor, on_event=events.append)
     b = SampleSchedule(P, 1.0, anchor)
     now = 0
     assert a.after(0, now) is None and b.after(0, now) is None
-    for k in range(1, 5):  # arm a: four cycles of 250 ms each
+    for k in range(1, 13):  # arm a: twelve cycles of 250 ms each
         now += 250 * MS
         assert a.after(k * P, now) is None
-    assert events == ["late_cycles"] * 4 and a.late == 4
-    assert anchor.slip_ns <= 250 * MS  # the first stall only
-    assert a.after(5 * P, now + MS) == now + P  # arm a paced again from where it is
+    assert events == ["late_cycles"] * 12 and a.late == 12
+    slipped = anchor.slip_ns
+    assert 0 < slipped <= SLIP_MAX_NS
+    assert b.after(P, 2 * MS) == P + slipped  # b waited once, by the bounded slip
+    dl = a.after(13 * P, now + MS)
+    assert dl is not None and dl > now  # arm a paced again from where it is
+    assert a.after(14 * P, dl + 30 * MS) is None  # a later single stall of 30 ms...
+    assert anchor.slip_ns == slipped + 30 * MS - P  # ...slips both again (the episode had ended)
 
 
 def test_a_sample_time_jump_re_anchors_that_loop_alone():
