@@ -29,8 +29,12 @@ def print_table(title: str, rows: list[dict], cols: list[str]) -> None:
 
 
 def _fmt(v) -> str:
+    """Floats: one decimal from 10 up, else four significant digits (a missed fraction of 0.00187 stays
+    0.001870, not 0.002)."""
     if isinstance(v, float):
-        return f"{v:.1f}" if abs(v) >= 10 else f"{v:.3f}"
+        if abs(v) >= 10:
+            return f"{v:.1f}"
+        return "0" if v == 0 else f"{v:#.4g}"
     return "" if v is None else str(v)
 
 

@@ -59,6 +59,7 @@ import zenoh
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import RESULTS, hop_baseline, hop_baselines, print_table, save_to, start_stack, stats_us  # noqa: E402, F401
+from bench.floor import FLOOR_S, floor_columns, run_floor  # noqa: E402
 from exo_runtime import realtime  # noqa: E402
 from exo_runtime.discovery import wait_services  # noqa: E402
 from exo_runtime.host import ComponentHost, Host, component_class  # noqa: E402
@@ -443,10 +444,12 @@ def run_loop_per_arm(stack: LocalStack, cfg_path: str, rate_hz: float, seconds: 
             "arms": {a: r["stats"] for a, r in res.items()}}
 
 
-def measure(layout: str, rate: float, seconds: float, log_root: Path, arm_model: str = "feedback") -> dict:
+def measure(layout: str, rate: float, seconds: float, log_root: Path, arm_model: str = "feedback",
+            floor_s: float = FLOOR_S) -> dict:
     with tempfile.TemporaryDirectory(prefix="exo-bench-loop-") as tmp:
         cfg = Path(tmp) / "loop.toml"
         cfg.write_text(f"[loop]\nrate_hz = {rate}\n")
+        floor = run_floor(rate, floor_s, str(cfg))  # the machine's floor, before the stack starts
         st = start_stack(log_root / f"loop_logs_{layout}_{int(rate)}",
                          layout_services(layout, str(cfg), Path(tmp) / "loop.mcap"))
         try:
@@ -465,7 +468,7 @@ def measure(layout: str, rate: float, seconds: float, log_root: Path, arm_model:
                 s.close()
         finally:
             st.stop()
-    r.update(layout=layout, hop=hop, hop_idle=hop_idle)
+    r.update(layout=layout, hop=hop, hop_idle=hop_idle, floor=floor)
     return r
 
 
@@ -479,7 +482,8 @@ def rows_of(run: dict) -> list[dict]:
                      "moved_fraction": a["moved_fraction"],
                      "cpu_core_ms_per_cycle": run["cpu_core_ms_per_cycle"],
                      "cpu_sim_ms_per_cycle": run["cpu_sim_ms_per_cycle"],
-                     "hop_p50_us": run["hop"]["p50_us"], "hop_idle_p50_us": run["hop_idle"]["p50_us"]})
+                     "hop_p50_us": run["hop"]["p50_us"], "hop_idle_p50_us": run["hop_idle"]["p50_us"],
+                     **floor_columns(run.get("floor", {}))})
     return rows
 
 
@@ -498,7 +502,7 @@ def median_rows(groups: list[list[dict]]) -> list[dict]:
 
 COLS = ["layout", "rate_hz", "arm", "cycles", "p50_us", "p99_us", "max_us", "missed_fraction",
         "admittance_fraction", "moved_fraction", "cpu_core_ms_per_cycle", "cpu_sim_ms_per_cycle", "hop_p50_us",
-        "hop_idle_p50_us"]
+        "hop_idle_p50_us", "floor_stall_fraction", "floor_p99_us"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -511,6 +515,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--arm-model", choices=sorted(ARM_MODELS), default="feedback",
                     help="feedback: ideal drives (q = q_ref), a pushing person (default); physics: the sim backend")
     ap.add_argument("--repeat", type=int, default=1, help="runs per (layout, rate); rows are their medians")
+    ap.add_argument("--floor-seconds", type=float, default=FLOOR_S,
+                    help=f"seconds of the pacer-floor baseline before each run (bench/floor.py; default {FLOOR_S:g}, "
+                         "0 = skip)")
     ap.add_argument("--out", default=str(RESULTS / "loop.json"))
     args = ap.parse_args(argv)
     # sensor_io's guard logs every latch; a loaded machine latches often (missed cycles): counted instead
@@ -521,7 +528,7 @@ def main(argv: list[str] | None = None) -> int:
         for layout in args.layouts.split(","):
             for rate in [float(r) for r in args.rates.split(",")]:
                 print(f"run {rep + 1}/{args.repeat}: {layout} {rate:g} Hz, {args.seconds:g} s ...", flush=True)
-                r = measure(layout, rate, args.seconds, RESULTS, args.arm_model)
+                r = measure(layout, rate, args.seconds, RESULTS, args.arm_model, args.floor_seconds)
                 r["repeat"] = rep
                 runs.append(r)
                 rows += rows_of(r)
@@ -530,8 +537,9 @@ def main(argv: list[str] | None = None) -> int:
         groups.append(rows)
     rows = median_rows(groups)
     title = ("sensor sample -> reference back (µs), both arms, recorder running; baselines: one Zenoh hop "
-             "back to back / after an idle period, same run" + (f"; medians of {args.repeat} runs" if args.repeat > 1
-                                                                 else ""))
+             "back to back / after an idle period, and the pacer floor (share of periods a bare pacing thread "
+             "woke more than one period late; its wake-up p99), same run"
+             + (f"; medians of {args.repeat} runs" if args.repeat > 1 else ""))
     print_table(title, rows, COLS)
     doc = {"rows": rows, "runs": runs}
     save_to("loop", doc, args.out)

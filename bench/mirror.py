@@ -42,6 +42,7 @@ import zenoh
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import RESULTS, hop_baselines, print_table, save_to, start_stack, stats_us  # noqa: E402
+from bench.floor import FLOOR_S, floor_columns, run_floor  # noqa: E402
 from bench.loop import (  # noqa: E402
     IN_PROCESS,
     FeedbackBackend,
@@ -146,13 +147,14 @@ def run_mirror(stack: LocalStack, s: zenoh.Session, cfg_path: str, rate_hz: floa
     return out
 
 
-def measure(rate: float, seconds: float, layout: str = "separate") -> dict:
+def measure(rate: float, seconds: float, layout: str = "separate", floor_s: float = FLOOR_S) -> dict:
     with tempfile.TemporaryDirectory(prefix="exo-bench-mirror-") as tmp:
         cfg = Path(tmp) / "mirror.toml"
         cfg.write_text(f'[loop]\nrate_hz = {rate}\n\n[mirror]\nleader = "{LEADER}"\nassist = 1.0\n'
                        f"stiffness = [{', '.join([str(rate)] * 7)}]\n\n"
                        f'[{FOLLOWER}.reference]\nmode = "mirror"\n')
         mcap = Path(tmp) / "mirror.mcap"
+        floor = run_floor(rate, floor_s, str(cfg))  # the machine's floor, before the stack starts
         common = ["--config", str(cfg), "--arm", "both"]
         hosted = IN_PROCESS.get(layout, ())
         procs = [] if "recorder" in hosted else [("recorder", "services.recorder", [*common, "--out", str(mcap)])]
@@ -176,19 +178,20 @@ def measure(rate: float, seconds: float, layout: str = "separate") -> dict:
                 s.close()
         finally:
             st.stop()
-    r.update(hop=hop, hop_idle=hop_idle, layout=layout)
+    r.update(hop=hop, hop_idle=hop_idle, layout=layout, floor=floor)
     return r
 
 
 COLS = ["layout", "rate_hz", "what", "cycles", "p50_us", "p99_us", "max_us", "missed_fraction", "mirror_fraction",
-        "cpu_core_ms_per_cycle", "hop_p50_us", "hop_idle_p50_us"]
+        "cpu_core_ms_per_cycle", "hop_p50_us", "hop_idle_p50_us", "floor_stall_fraction", "floor_p99_us"]
 
 
 def rows_of(r: dict) -> list[dict]:
     common = {"layout": r["layout"], "rate_hz": int(r["rate_hz"]), "cycles": r["cycles"],
               "missed_fraction": r["missed_fraction"],
               "mirror_fraction": r["mirror_fraction"], "cpu_core_ms_per_cycle": r["cpu_core_ms_per_cycle"],
-              "hop_p50_us": r["hop"]["p50_us"], "hop_idle_p50_us": r["hop_idle"]["p50_us"]}
+              "hop_p50_us": r["hop"]["p50_us"], "hop_idle_p50_us": r["hop_idle"]["p50_us"],
+              **floor_columns(r.get("floor", {}))}
     out = []
     cases = (("leader sample -> follower ref", r["mirror"]), ("follower sample -> its ref", r["follower_loop"]))
     for what, st in cases:
@@ -205,6 +208,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rates", default="1000")
     ap.add_argument("--layouts", default="separate,composed", help=" | ".join(LAYOUTS) + ", comma-separated")
     ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--floor-seconds", type=float, default=FLOOR_S,
+                    help=f"seconds of the pacer-floor baseline before each run (bench/floor.py; default {FLOOR_S:g}, "
+                         "0 = skip)")
     ap.add_argument("--out", default=str(RESULTS / "mirror.json"))
     args = ap.parse_args(argv)
     runs, groups = [], []
@@ -212,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
         rows = []
         for layout, rate in [(lay, float(x)) for lay in args.layouts.split(",") for x in args.rates.split(",")]:
             print(f"run {rep + 1}/{args.repeat}: {layout} {rate:g} Hz, {args.seconds:g} s ...", flush=True)
-            r = measure(rate, args.seconds, layout)
+            r = measure(rate, args.seconds, layout, args.floor_seconds)
             runs.append(r)
             rows += rows_of(r)
             print(f"  cpu per cycle {r['cpu_core_ms_per_cycle']:.3f} core-ms: "
@@ -220,7 +226,8 @@ def main(argv: list[str] | None = None) -> int:
                   + f"; unidentified {r['unidentified']}, warm-up re-arms {r['warmup_rearms']}", flush=True)
         groups.append(rows)
     rows = median_rows(groups)
-    print_table("mirror latency (µs), recorder running, beside the follower's own loop and one Zenoh hop (same run)"
+    print_table("mirror latency (µs), recorder running, beside the follower's own loop, one Zenoh hop and the "
+                "pacer floor (bench/floor.py; same run)"
                 + (f"; medians of {args.repeat} runs" if args.repeat > 1 else ""), rows, COLS)
     doc = {"rows": rows, "runs": runs}
     save_to("mirror", doc, args.out)
