@@ -85,6 +85,9 @@ class Evaluation:
     #: cycles in which the soft joint limit (reference.soft_limit_margin) slowed a joint: reported, not
     #: a violation (it is the controller's own range end, in front of the safety limiter)
     n_soft_limited: int = 0
+    #: the largest per-cycle change of dq_ref as a fraction of the limiter's bound ddq_max Δt, over cycles
+    #: and joints (1 = the acceleration limiter clips): how much of the acceleration limit the gains use
+    accel_peak: float = 0.0
 
     @property
     def all_touched(self) -> bool:
@@ -147,18 +150,22 @@ def evaluate(cfg: ArmConfig, gains: Gains, subject: str, targets: list[int], see
     over = np.zeros(len(out["t_s"]), dtype=bool)
     for w in out["wrench"].values():
         over |= (np.linalg.norm(w[:, :3], axis=1) > f_max) | (np.linalg.norm(w[:, 3:], axis=1) > t_max)
+    dv_max = np.asarray(cfg["limits.ddq_max"], dtype=float) * cfg.dt
+    accel = np.abs(np.diff(out["dq_ref"], axis=0)) / dv_max
     return Evaluation(
         power_mw=float(sum(out["mean_power_W"].values()) * 1e3),
         power_per_sensor_mw={s: float(v * 1e3) for s, v in out["mean_power_W"].items()},
         task_error_m=err, touched=int(np.isfinite(out["touch_time_s"]).sum()), n_moves=len(out["touch_time_s"]),
         jerk_median=float(np.mean(np.median(jerk, axis=0))), n_hold=int(out["n_hold"]),
         n_limited=int(out.get("n_limited", 0)), max_force_n=float(max(out["max_force_N"].values())),
-        limit_margin_deg=margin, n_wrench=int(over.sum()), n_soft_limited=int(out.get("n_soft_limited", 0)))
+        limit_margin_deg=margin, n_wrench=int(over.sum()), n_soft_limited=int(out.get("n_soft_limited", 0)),
+        accel_peak=float(accel.max()) if accel.size else 0.0)
 
 
 def violations(e: Evaluation, ref: Evaluation, error_margin: float = 0.10,
-               jerk_margin: float = 0.0) -> list[str]:
-    """Every constraint of the module docstring that ``e`` breaks against ``ref`` (empty: feasible)."""
+               jerk_margin: float = 0.0, accel_ratio_max: float | None = None) -> list[str]:
+    """Every constraint of the module docstring that ``e`` breaks against ``ref`` (empty: feasible);
+    ``accel_ratio_max`` (the search only): the acceleration headroom bound on ``accel_peak``."""
     out = []
     if e.n_hold > 0:
         out.append(f"{e.n_hold} cycles in hold (a safety limit was hit)")
@@ -173,6 +180,9 @@ def violations(e: Evaluation, ref: Evaluation, error_margin: float = 0.10,
                    f"{ref.task_error_m * 1e3:.1f}")
     if e.jerk_median > (1.0 - jerk_margin) * ref.jerk_median:
         out.append(f"jerk {e.jerk_median:.3g} > {1 - jerk_margin:.2f} x shipped {ref.jerk_median:.3g}")
+    if accel_ratio_max is not None and e.accel_peak > accel_ratio_max * ref.accel_peak:
+        out.append(f"peak acceleration {e.accel_peak:.3f} of ddq_max > {accel_ratio_max:.2f} x shipped "
+                   f"{ref.accel_peak:.3f}")
     return out
 
 
@@ -281,6 +291,11 @@ def _ratio(a: float, b: float) -> float:
     return a / b if b > 0 else math.inf
 
 
+def _accel_ratio(e: Evaluation, ref: Evaluation) -> float:
+    """``e``'s peak acceleration over ``ref``'s (1 when both are 0: a run that never accelerated)."""
+    return 1.0 if e.accel_peak == 0.0 and ref.accel_peak == 0.0 else _ratio(e.accel_peak, ref.accel_peak)
+
+
 def _stat(values: list[float]) -> dict:
     from exo_analysis.repeats import mean_ci
 
@@ -288,6 +303,13 @@ def _stat(values: list[float]) -> dict:
     return {"mean": s.mean, "lo": s.lo, "hi": s.hi, "n": s.n, "min": float(np.min(values)),
             "max": float(np.max(values))}
 
+
+#: the search's acceleration headroom: a candidate may use at most this multiple of the shipped gains'
+#: peak acceleration (``Evaluation.accel_peak``, the fraction of ``limits.ddq_max``) on every training
+#: subject and seed. The training subjects stay below half the limit with any gains of the trust
+#: region, so "no limiter cycle" never bound there, while the best unbounded candidate drove a harder
+#: pushing held-out subject into the acceleration limit (stop 19, docs/tuning.md); None = no bound
+ACCEL_RATIO_MAX: float | None = 1.0
 
 #: back-off factors along the line from the shipped gains (0) to the best candidate (1): if the best
 #: candidate makes a safety limit act on a held-out seed, the validation tries these in turn
@@ -309,7 +331,7 @@ def fit_hyper(cfg: ArmConfig, train: list[str], holdout: str, *, seed: int = 1, 
               holdout_targets: list[int] | None = None, repeats: int = 5, train_seeds: int = 1,
               state_path: Path | None = None, progress: Callable[[int, int], None] | None = None,
               error_margin: float = 0.10, search_margin: float = 0.05, pd: bool = True,
-              step: float = 0.4) -> dict:
+              step: float = 0.4, accel_ratio_max: float | None = ACCEL_RATIO_MAX) -> dict:
     """The search and the held-out validation of the module docstring; returns a dict with the best
     gains, every candidate (``history``) and the held-out figures (``validation``).
 
@@ -335,7 +357,7 @@ def fit_hyper(cfg: ArmConfig, train: list[str], holdout: str, *, seed: int = 1, 
     meta = {"train": train, "holdout": holdout, "seed": seed, "budget": budget, "targets": targets,
             "settle_s": settle_s, "holdout_targets": holdout_targets, "repeats": repeats, "start": g0.key(),
             "pd": pd, "step": step, "error_margin": error_margin, "search_margin": search_margin,
-            "config": _config_fingerprint(cfg)}
+            "config": _config_fingerprint(cfg), "accel_ratio_max": accel_ratio_max}
     if train_seeds != 1:  # (a state file of a one-seed run stays valid)
         meta["train_seeds"] = train_seeds
     state = State(state_path, meta)
@@ -373,22 +395,27 @@ def fit_hyper(cfg: ArmConfig, train: list[str], holdout: str, *, seed: int = 1, 
             rows = []
             for sd in tr_seeds:
                 e, r = ev(g, s, targets, sd, settle_s), refs[(s, sd)]
-                v = violations(e, r, error_margin - search_margin, search_margin)
+                v = violations(e, r, error_margin - search_margin, search_margin, accel_ratio_max)
                 pr, er, jr = _ratio(e.power_mw, r.power_mw), _ratio(e.task_error_m, r.task_error_m), \
                     _ratio(e.jerk_median, r.jerk_median)
+                ar = _accel_ratio(e, r)
                 rows.append({"seed": sd, "power_mw": e.power_mw, "power_ratio": pr, "error_ratio": er,
-                             "jerk_ratio": jr, "touched": f"{e.touched}/{e.n_moves}", **e.limit_hits})
+                             "jerk_ratio": jr, "accel_ratio": ar, "touched": f"{e.touched}/{e.n_moves}",
+                             **e.limit_hits})
                 ratios.append(pr)
                 # any safety limit acting on any training seed, or a target missed: infeasible
                 rejected += int(e.hit_any_limit) + int(e.touched < r.touched)
                 pen += 20.0 * max(0.0, er - (1.0 + error_margin - search_margin))
                 pen += 5.0 * max(0.0, jr - (1.0 - search_margin))
+                if accel_ratio_max is not None:
+                    pen += 20.0 * max(0.0, ar - accel_ratio_max)
                 tag = s if len(tr_seeds) == 1 else f"{s} seed {sd}"
                 why += [f"{tag}: {w}" for w in v]
             per[s] = {"power_mw": float(np.mean([r["power_mw"] for r in rows])),
                       "power_ratio": float(np.mean([r["power_ratio"] for r in rows])),
                       "error_ratio": float(np.max([r["error_ratio"] for r in rows])),
                       "jerk_ratio": float(np.max([r["jerk_ratio"] for r in rows])),
+                      "accel_ratio": float(np.max([r["accel_ratio"] for r in rows])),
                       "touched": ", ".join(r["touched"] for r in rows),
                       "n_hold": sum(r["hold"] for r in rows), "n_limited": sum(r["limiter"] for r in rows),
                       "n_wrench": sum(r["wrench"] for r in rows), "per_seed": rows}
@@ -435,6 +462,9 @@ def fit_hyper(cfg: ArmConfig, train: list[str], holdout: str, *, seed: int = 1, 
         "power_change": _stat([t.power_mw / s.power_mw - 1.0 for s, t in pairs]),
         "error_ratio": _stat([t.task_error_m / s.task_error_m for s, t in pairs]),
         "jerk_ratio": _stat([t.jerk_median / s.jerk_median for s, t in pairs]),
+        "accel_ratio": _stat([_accel_ratio(t, s) for s, t in pairs]),
+        "accel_peak_shipped": max(s.accel_peak for s, _ in pairs),
+        "accel_peak_tuned": max(t.accel_peak for _, t in pairs),
         "shipped_power_mw": _stat([s.power_mw for s, _ in pairs]),
         "tuned_power_mw": _stat([t.power_mw for _, t in pairs]),
         "shipped_error_mm": _stat([s.task_error_m * 1e3 for s, _ in pairs]),
@@ -521,6 +551,9 @@ def add_hyper_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--state", default=None, help="state file for resuming (default: tune_hyper_state.json)")
     p.add_argument("--pd", action=argparse.BooleanOptionalAction, default=True,
                    help="also tune scheme A's PD (kp per joint group, kd, filter_hz); --no-pd: alpha only")
+    p.add_argument("--accel-ratio", type=float, default=ACCEL_RATIO_MAX,
+                   help="search bound: peak acceleration (fraction of limits.ddq_max) at most this multiple of the "
+                        f"shipped gains' on every training run (default {ACCEL_RATIO_MAX}; 0 = no bound)")
     p.add_argument("--json", action="store_true")
 
 
@@ -554,6 +587,8 @@ def run_hyper(args: argparse.Namespace) -> int:
             raise ExoError("--subjects: at least one training subject is needed")
         if not args.settle > 0:
             raise ExoError(f"--settle {args.settle}: must be > 0 s")
+        if not (math.isfinite(args.accel_ratio) and args.accel_ratio >= 0):
+            raise ExoError(f"--accel-ratio {args.accel_ratio}: must be >= 0 (0 = no bound)")
         targets = _ints(args.targets, "--targets")
         ho_targets = _ints(args.holdout_targets, "--holdout-targets")
         state = Path(args.state or "tune_hyper_state.json")
@@ -563,7 +598,8 @@ def run_hyper(args: argparse.Namespace) -> int:
             res = fit_hyper(cfg, train, holdout, seed=args.seed, budget=args.budget, targets=targets,
                             settle_s=args.settle, holdout_targets=ho_targets, repeats=args.repeats,
                             state_path=state, progress=lambda k, n: prog.update(task, completed=k, total=n),
-                            pd=args.pd, train_seeds=args.train_seeds)
+                            pd=args.pd, train_seeds=args.train_seeds,
+                            accel_ratio_max=args.accel_ratio if args.accel_ratio and args.accel_ratio > 0 else None)
     except (ExoError, ValueError) as e:
         console.print(f"[red]exo tune hyper:[/] {e}", soft_wrap=True)
         return 2
@@ -590,8 +626,9 @@ def run_hyper(args: argparse.Namespace) -> int:
     rows = [[str(c["index"]), f"{c['power_ratio']:.3f}", "yes" if c["feasible"] else "no", c["why"] or "-",
              *[f"{c['per_subject'][s]['error_ratio']:.3f}, {c['per_subject'][s]['jerk_ratio']:.3f}"
                for s in train]] for c in res["history"]]
+    accel = "" if not args.accel_ratio else f", peak acceleration <= {args.accel_ratio:g} x"
     print_table(head, rows, f"candidates (training: {','.join(train)}, targets {args.targets}, "
-                f"settle {args.settle} s; bounds during the search: error <= 1.05 x, jerk <= 0.95 x)")
+                f"settle {args.settle} s; bounds during the search: error <= 1.05 x, jerk <= 0.95 x{accel})")
     n = len(v["seeds"])
     head = ["held-out " + holdout + f" ({n} seeds, 8 targets)", "shipped", "tuned", "tuned / shipped (95 % CI)"]
     rows = [
@@ -603,6 +640,8 @@ def run_hyper(args: argparse.Namespace) -> int:
         ["task-space error RMS (mm)", _fmt_stat(v["shipped_error_mm"]), _fmt_stat(v["tuned_error_mm"]),
          _fmt_stat(v["error_ratio"], spec=".3f") + f" (max {v['error_ratio']['max']:.3f})"],
         ["median joint jerk", "", "", _fmt_stat(v["jerk_ratio"], spec=".3f") + f" (max {v['jerk_ratio']['max']:.3f})"],
+        ["peak acceleration (fraction of ddq_max)", f"{v['accel_peak_shipped']:.3f}", f"{v['accel_peak_tuned']:.3f}",
+         _fmt_stat(v["accel_ratio"], spec=".3f") + f" (max {v['accel_ratio']['max']:.3f})"],
         ["targets touched", "{}/{}".format(*v["touched_shipped"]), "{}/{}".format(*v["touched_tuned"]), ""],
         ["cycles with a safety limit acting: hold / limiter / wrench",
          " / ".join(str(sum(h[k] for h in v["limit_hits_per_seed_shipped"])) for k in ("hold", "limiter", "wrench")),

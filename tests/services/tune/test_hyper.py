@@ -133,6 +133,32 @@ def test_constraints_bound_the_answer_and_limits_are_never_crossed(monkeypatch):
     assert res["validation"]["hold_cycles_tuned"] == 0 and res["validation"]["within_constraints"]
 
 
+def test_acceleration_headroom_bounds_the_search(monkeypatch):
+    """Power falls with the shoulder admittance a and the peak acceleration rises with a and the filter
+    frequency f (log factors): accel = 0.3 exp(a + f). With the headroom bound (default: at most the
+    shipped gains' peak) the answer keeps a + f <= 0, so it lowers the filter to buy admittance; with
+    the bound off (None) it takes the trust region's admittance at the shipped filter or above. (The
+    jerk is lower away from the shipped gains, so only the headroom binds.)"""
+    def evaluate(cfg, gains, subject, targets, seed, arm="right", settle_s=2.0):
+        a, f = math.log(gains.kp[0] / G0.kp[0]), math.log(gains.filter_hz / G0.filter_hz)
+        return H.Evaluation(power_mw=100.0 * math.exp(-a) * (1.0 + 0.05 * f * f), power_per_sensor_mw={"upper": 1.0},
+                            task_error_m=0.02, touched=len(targets), n_moves=len(targets),
+                            jerk_median=5.0 * (1.0 - 0.1 * min(1.0, 10.0 * (a * a + f * f))), n_hold=0,
+                            accel_peak=0.3 * math.exp(a + f))
+    monkeypatch.setattr(H, "evaluate", evaluate)
+    res = H.fit_hyper(CFG, ["S1"], "S3", seed=1, budget=150, repeats=2)
+    g = res["gains"]
+    a, f = math.log(g.kp[0] / G0.kp[0]), math.log(g.filter_hz / G0.filter_hz)
+    assert a > 0.3 and a + f <= 1e-6, (a, f)
+    assert res["validation"]["accel_ratio"]["max"] <= 1.0 + 1e-6
+    for c in res["history"]:  # every candidate above the shipped peak is reported as not feasible
+        if c["per_subject"]["S1"]["accel_ratio"] > 1.0 + 1e-9:
+            assert not c["feasible"] and "peak acceleration" in c["why"]
+    free = H.fit_hyper(CFG, ["S1"], "S3", seed=1, budget=150, repeats=2, accel_ratio_max=None)
+    a2, f2 = math.log(free["gains"].kp[0] / G0.kp[0]), math.log(free["gains"].filter_hz / G0.filter_hz)
+    assert a2 + f2 > 0.3 and free["validation"]["accel_ratio"]["max"] > 1.3
+
+
 def test_search_is_deterministic_given_the_seed_and_resumes(tmp_path, monkeypatch):
     calls: list = []
     monkeypatch.setattr(H, "evaluate", _quadratic_loop(calls))
