@@ -312,12 +312,30 @@ def _stat(values: list[float]) -> dict:
 ACCEL_RATIO_MAX: float | None = 1.0
 
 #: back-off factors along the line from the shipped gains (0) to the best candidate (1): if the best
-#: candidate makes a safety limit act on a held-out seed, the validation tries these in turn
+#: candidate breaks a validation constraint on the held-out seeds (a safety limit acting, the mean error
+#: or jerk ratio, a target missed), the validation tries these in turn
 BACKOFF = (1.0, 0.75, 0.5, 0.25, 0.0)
 
 
 def _hits_per_seed(seeds: list[int], evals: list[Evaluation]) -> list[dict]:
     return [{"seed": sd, **e.limit_hits, "soft": e.n_soft_limited} for sd, e in zip(seeds, evals, strict=True)]
+
+
+def _held_out_why(pairs: list[tuple[Evaluation, Evaluation]], error_margin: float) -> list[str]:
+    """The validation's constraints that the (shipped, tuned) pairs of the held-out seeds break: the mean
+    task-error ratio, the mean jerk ratio, every target touched, no safety limit acting (empty: within)."""
+    why = []
+    er = float(np.mean([t.task_error_m / s.task_error_m for s, t in pairs]))
+    jr = float(np.mean([t.jerk_median / s.jerk_median for s, t in pairs]))
+    if not er <= 1.0 + error_margin:
+        why.append(f"mean task error ratio {er:.3f} > {1 + error_margin:.2f}")
+    if not jr <= 1.0:
+        why.append(f"mean jerk ratio {jr:.3f} > 1")
+    if sum(t.touched for _, t in pairs) < sum(t.n_moves for _, t in pairs):
+        why.append("not every target touched")
+    if any(t.hit_any_limit for _, t in pairs):
+        why.append("a safety limit acted on a held-out seed")
+    return why
 
 
 def _config_fingerprint(cfg: ArmConfig) -> str:
@@ -338,8 +356,9 @@ def fit_hyper(cfg: ArmConfig, train: list[str], holdout: str, *, seed: int = 1, 
     Training runs every subject on ``train_seeds`` seeds (``seed``, ``seed + 1``, ...); a candidate
     that makes any safety limit act (:attr:`Evaluation.limit_hits`: hold, limiter, wrench) on any
     training subject and seed is infeasible. The validation reports the limit hits per held-out seed;
-    if the best candidate hits one, it backs off along the line to the shipped gains
-    (:data:`BACKOFF`) until no held-out seed hits, and says so (``validation["backoff"]``)."""
+    if the best candidate hits one, or breaks the validation's error, jerk or target bound, it backs off
+    along the line to the shipped gains (:data:`BACKOFF`) until every constraint holds on the held-out
+    seeds, and says so (``validation["backoff"]``, each factor with its broken constraints)."""
     from scipy.optimize import minimize
 
     targets = [2, 5, 7] if targets is None else list(targets)
@@ -448,10 +467,11 @@ def fit_hyper(cfg: ArmConfig, train: list[str], holdout: str, *, seed: int = 1, 
         tuned = shipped if f == 0.0 else [ev(best, holdout, holdout_targets, sd, FULL_SETTLE_S) for sd in ho_seeds]
         hits = _hits_per_seed(ho_seeds, tuned)
         n_hits = sum(h["hold"] + h["limiter"] + h["wrench"] for h in hits)
-        backoff.append({"factor": f, "limit_hits_per_seed": hits, "limit_hit_cycles": n_hits,
+        broken = _held_out_why(list(zip(shipped, tuned, strict=True)), error_margin)
+        backoff.append({"factor": f, "limit_hits_per_seed": hits, "limit_hit_cycles": n_hits, "why": broken,
                         "power_change_mean": float(np.mean([t.power_mw / s.power_mw - 1.0
                                                             for s, t in zip(shipped, tuned, strict=True)]))})
-        if n_hits == 0:
+        if not broken:  # within every validation constraint (safety limits, error, jerk, targets)
             break
         if i + 1 < len(factors) and factors[i + 1] != 0.0:
             n_total[0] += repeats
@@ -481,6 +501,9 @@ def fit_hyper(cfg: ArmConfig, train: list[str], holdout: str, *, seed: int = 1, 
         "limit_hits_per_seed_tuned": _hits_per_seed(ho_seeds, [t for _, t in pairs]),
         "limit_hits_per_seed_shipped": _hits_per_seed(ho_seeds, [s for s, _ in pairs]),
         "best_hit_limits": backoff[0]["limit_hit_cycles"] > 0 and backoff[0]["factor"] == 1.0,
+        #: the best candidate broke a validation constraint (a safety limit, or the error, jerk or target
+        #: bound) on the held-out seeds, so the output was backed off toward the shipped gains
+        "backed_off": backoff[0]["factor"] == 1.0 and bool(backoff[0]["why"]),
         "backoff": backoff,
         "backoff_factor": factor,
         "max_force_n_tuned": max(t.max_force_n for _, t in pairs),
@@ -491,17 +514,9 @@ def fit_hyper(cfg: ArmConfig, train: list[str], holdout: str, *, seed: int = 1, 
         "pairs": [{"seed": sd, "shipped": asdict(s), "tuned": asdict(t)} for sd, (s, t) in zip(ho_seeds, pairs,
                                                                                               strict=True)],
     }
-    pc, er, jr = validation["power_change"], validation["error_ratio"], validation["jerk_ratio"]
-    why = []
-    if not (er["mean"] <= 1.0 + error_margin):
-        why.append(f"mean task error ratio {er['mean']:.3f} > {1 + error_margin:.2f}")
-    if not (jr["mean"] <= 1.0):
-        why.append(f"mean jerk ratio {jr['mean']:.3f} > 1")
-    if validation["touched_tuned"][0] < validation["touched_tuned"][1]:
-        why.append("not every target touched")
-    if backoff[-1]["limit_hit_cycles"]:
-        why.append("a safety limit acted on a held-out seed even with the shipped gains" if factor == 0.0
-                   else "a safety limit acted on a held-out seed")
+    pc = validation["power_change"]
+    why = [w + (" even with the shipped gains" if factor == 0.0 and w.startswith("a safety limit") else "")
+           for w in _held_out_why(pairs, error_margin)]
     validation["within_constraints"] = not why
     validation["why"] = "; ".join(why)
     validation["goal_met"] = bool(not why and math.isfinite(pc["hi"]) and pc["hi"] <= -0.20) or \
@@ -607,7 +622,7 @@ def run_hyper(args: argparse.Namespace) -> int:
     note = (f"exo tune hyper --subjects {','.join(train)} --holdout {holdout} --seed {args.seed}: held-out power "
             f"change {_fmt_stat(v['power_change'], pct=True)} over {len(v['seeds'])} seeds, safety-limit cycles "
             f"{v['hold_cycles_tuned'] + v['limited_cycles_tuned'] + v['wrench_cycles_tuned']}"
-            + (f", backed off to {v['backoff_factor']:.2f}" if v["best_hit_limits"] else ""))
+            + (f", backed off to {v['backoff_factor']:.2f}" if v["backed_off"] else ""))
     snippet = toml_snippet(res["gains"], note, pd=args.pd)
     if args.out:
         Path(args.out).write_text(snippet)
@@ -655,15 +670,16 @@ def run_hyper(args: argparse.Namespace) -> int:
     ]
     print_table(head, rows, "validation on the held-out subject, paired per seed")
     head = ["back-off factor (1 = best candidate, 0 = shipped)", "power change (mean)",
-            *[f"seed {sd}: hold / limiter / wrench (soft)" for sd in v["seeds"]]]
+            *[f"seed {sd}: hold / limiter / wrench (soft)" for sd in v["seeds"]], "constraints broken"]
     rows = [[f"{b['factor']:.2f}", f"{b['power_change_mean'] * 100:+.1f} %",
-             *[f"{h['hold']} / {h['limiter']} / {h['wrench']} ({h.get('soft', 0)})" for h in b["limit_hits_per_seed"]]]
-            for b in v["backoff"]]
-    print_table(head, rows, "safety limits on the held-out seeds (cycles in which each acted); the output is the "
-                "last row")
-    if v["best_hit_limits"]:
-        console.print(f"[yellow]the best candidate made a safety limit act on a held-out seed: backed off to "
-                      f"{v['backoff_factor']:.2f} of its step from the shipped gains[/]")
+             *[f"{h['hold']} / {h['limiter']} / {h['wrench']} ({h.get('soft', 0)})" for h in b["limit_hits_per_seed"]],
+             "; ".join(b.get("why", [])) or "-"] for b in v["backoff"]]
+    print_table(head, rows, "safety limits and the validation's constraints on the held-out seeds (cycles in which "
+                "each limit acted); the output is the last row")
+    if v["backed_off"]:
+        console.print(f"[yellow]the best candidate broke a constraint on the held-out seeds "
+                      f"({'; '.join(v['backoff'][0]['why'])}): backed off to {v['backoff_factor']:.2f} of its step "
+                      f"from the shipped gains[/]")
     console.print(f"training power ratio {res['train_power_ratio']:.3f} (best feasible of {res['n_feasible']} of "
                   f"{res['n_candidates']} candidates); held-out within constraints: {v['within_constraints']} "
                   f"{v['why']}; goal (-20 %, CI) met: {v['goal_met']}")

@@ -289,3 +289,25 @@ def test_a_limit_acting_on_a_held_out_seed_backs_off_until_it_does_not(monkeypat
     cap = capsys.readouterr()
     assert "seed 1002: hold / limiter / wrench" in cap.out and "0 / 7 / 0" in cap.out
     assert "backed off" in cap.err
+
+
+def test_an_error_bound_broken_on_the_held_out_subject_backs_off_too(monkeypatch):
+    """No safety limit ever acts; the held-out subject's task error grows with the shoulder admittance
+    a (1 + 0.4 a: above 1.10 for a > 0.25) while the training subject's stays flat, so the best candidate
+    breaks the validation's error bound and the output backs off until the mean error ratio is within."""
+    def evaluate(cfg, gains, subject, targets, seed, arm="right", settle_s=2.0):
+        a = math.log(gains.kp[0] / G0.kp[0])
+        err = 0.02 * (1.0 + 0.4 * max(a, 0.0)) if subject == "S3" else 0.02
+        return H.Evaluation(power_mw=100.0 * math.exp(-a), power_per_sensor_mw={"upper": 1.0},
+                            task_error_m=err, touched=len(targets), n_moves=len(targets),
+                            jerk_median=10.0 * math.exp(-a), n_hold=0)
+    monkeypatch.setattr(H, "evaluate", evaluate)
+    res = H.fit_hyper(CFG, ["S1"], "S3", seed=1, budget=40, repeats=2)
+    v = res["validation"]
+    a_best = math.log(H.Space(G0).gains(np.array(res["best"]["x"])).kp[0] / G0.kp[0])
+    assert a_best > 0.5 and v["backed_off"] and not v["best_hit_limits"]
+    assert "mean task error ratio" in v["backoff"][0]["why"][0]
+    assert v["backoff"][-1]["why"] == [] and 0.0 < v["backoff_factor"] < 1.0
+    assert v["within_constraints"] and v["error_ratio"]["mean"] <= 1.10
+    a_out = math.log(res["gains"].kp[0] / G0.kp[0])
+    assert a_out == pytest.approx(v["backoff_factor"] * a_best) and 0.0 < a_out <= 0.25 + 1e-9
