@@ -65,8 +65,17 @@ ARM_REQUEST_TIMEOUT_S = 2.0
 
 
 class ReferenceComponent(Component):
-    """One :class:`ArmReference` per arm, under one lock, between the torque estimates (joined with
-    the sensor samples) and the joint references."""
+    """One :class:`ArmReference` per arm, each under its own lock, between the torque estimates (joined
+    with the sensor samples) and the joint references.
+
+    Why a lock per arm: the two arms' chains run on their own threads (sensor_io's cycle threads when
+    hosted with it, Zenoh's callback threads otherwise). Under one lock, one arm's cycle, which publishes
+    its reference (and, hosted, delivers it to sensor_io) inside the lock, made the other arm's sample
+    wait: 107 waits of more than 0.5 ms and one of 4.2 ms in 20 s at 1 kHz (stop 22). The arms share no
+    state here: a callback of arm ``a`` takes ``a``'s lock, and the peer feeds (bilateral mirror:
+    the follower's samples and targets to the leader) take the peer's lock on their own, never both
+    at once, so no lock order is needed. Only the wall-clock checks, the e-stop and a fault visit every
+    arm, one lock at a time."""
 
     service = "reference"
     description = "Joint reference generation (paper III-B), limits, hold; every arm comes up in hold"
@@ -74,7 +83,7 @@ class ReferenceComponent(Component):
     def __init__(self, host: ComponentHost, dep, arms: list[str], args: argparse.Namespace):
         super().__init__(host, dep, arms, args)
         cfgs: dict[str, ArmConfig] = {a: dep.arm(a) for a in arms}
-        self.lock = threading.Lock()
+        self.locks: dict[str, threading.Lock] = {a: threading.Lock() for a in cfgs}
         self.arms: dict[str, ArmReference] = {}
         self._peer_subs: set[str] = set()
         self.outs: dict[str, Output] = {}
@@ -87,13 +96,13 @@ class ReferenceComponent(Component):
             self.arms[arm] = ArmReference(arm, cfg, out.put, host.set_state, host.counters)
             host.set_state(arm, "hold", "not_armed", "waiting for an explicit arm")
         for arm in cfgs:
-            host.reads(keys.sensors(arm), SensorSample, self._locked(lambda m, a=arm: self._on_sensors(a, m)), arm=arm)
-            host.reads(keys.torque(arm), TorqueEstimate, self._locked(self.arms[arm].on_torque), arm=arm)
-            host.reads(keys.mirror(arm), MirrorTarget, self._locked(lambda m, a=arm: self._on_mirror(a, m)), arm=arm)
+            host.reads(keys.sensors(arm), SensorSample, lambda m, a=arm: self._on_sensors(a, m), arm=arm)
+            host.reads(keys.torque(arm), TorqueEstimate, self._locked(arm, self.arms[arm].on_torque), arm=arm)
+            host.reads(keys.mirror(arm), MirrorTarget, lambda m, a=arm: self._on_mirror(a, m), arm=arm)
             host.serve_config(arm, lambda a=arm: self.arms[a].cfg.to_dict(), lambda ch, a=arm: self.change(a, ch))
         for arm in cfgs:
             self._wire_peer(arm)
-        host.on_estop(self._locked(self._on_estop))
+        host.on_estop(self._on_estop)
 
     def start(self, stop: threading.Event) -> None:
         self._watch = threading.Thread(target=self._watch_inputs, name="reference-inputs", daemon=True)
@@ -109,8 +118,8 @@ class ReferenceComponent(Component):
         while it produces no reference. A re-arm request that no cycle consumed within
         :data:`ARM_REQUEST_TIMEOUT_S` is forgotten (hold/arm_expired): sensor_io started or resumed
         later must not arm on an old release."""
-        with self.lock:
-            for arm, a in self.arms.items():
+        for arm, a in self.arms.items():
+            with self.locks[arm]:
                 idle = now - self._last_input[arm]
                 if idle > NO_INPUT_TIMEOUT_S and a.core.state != "hold" and not a.idle:
                     a.on_input_timeout(f"no sensor sample on {keys.sensors(arm)} for {idle:.1f} s")
@@ -129,19 +138,29 @@ class ReferenceComponent(Component):
     def _on_sensors(self, arm: str, s: SensorSample) -> None:
         a = self.arms.get(arm)
         if a is not None:
-            self._last_input[arm] = time.monotonic()
-            a.on_sensors(s)
-        peer = self.arms.get(other_arm(arm))
-        if peer is not None:
-            peer.on_peer_sensors(s)
+            with self.locks[arm]:
+                self._last_input[arm] = time.monotonic()
+                a.on_sensors(s)
+        self._to_peer(arm, lambda peer: peer.on_peer_sensors(s))
 
     def _on_mirror(self, arm: str, m: MirrorTarget) -> None:
-        peer = self.arms.get(other_arm(arm))
-        if peer is not None:
-            peer.on_peer_mirror(m)
+        self._to_peer(arm, lambda peer: peer.on_peer_mirror(m))
         a = self.arms.get(arm)
         if a is not None:
-            a.on_mirror(m)
+            with self.locks[arm]:
+                a.on_mirror(m)
+
+    def _to_peer(self, arm: str, feed: Callable[[ArmReference], None]) -> None:
+        """``feed`` the other arm's :class:`ArmReference` (served here) under its own lock, if it listens
+        to ``arm`` (bilateral feedback of a leader). Unread without a lock when it does not: the attribute
+        changes only under the peer's lock (a live config change), and a sample missed at that moment
+        is one sample of feedback, re-checked under the lock before use."""
+        other = other_arm(arm)
+        peer = self.arms.get(other)
+        if peer is None or peer.bilateral is None:
+            return
+        with self.locks[other]:
+            feed(peer)
 
     def _wire_peer(self, arm: str) -> None:
         """Bilateral feedback of a leader served here whose follower is served elsewhere: subscribe the
@@ -150,14 +169,15 @@ class ReferenceComponent(Component):
         if self.arms[arm].bilateral is None or other in self.arms or other in self._peer_subs:
             return
         self._peer_subs.add(other)
-        self.host.reads(keys.sensors(other), SensorSample, self._locked(lambda m: self._on_sensors(other, m)),
-                        arm=other)
-        self.host.reads(keys.mirror(other), MirrorTarget, self._locked(lambda m: self._on_mirror(other, m)), arm=other)
+        self.host.reads(keys.sensors(other), SensorSample, lambda m: self._on_sensors(other, m), arm=other)
+        self.host.reads(keys.mirror(other), MirrorTarget, lambda m: self._on_mirror(other, m), arm=other)
         log.info("bilateral feedback for %s: listening to %s and %s", arm, keys.sensors(other), keys.mirror(other))
 
-    def _locked(self, fn: Callable[[Any], None]) -> Callable[[Any], None]:
+    def _locked(self, arm: str, fn: Callable[[Any], None]) -> Callable[[Any], None]:
+        lock = self.locks[arm]
+
         def wrapped(msg: Any) -> None:
-            with self.lock:
+            with lock:
                 fn(msg)
 
         return wrapped
@@ -165,7 +185,9 @@ class ReferenceComponent(Component):
     def _on_estop(self, e: EStop) -> None:
         now = time.monotonic()
         for arm, a in self.arms.items():
-            if e.arm in (arm, "both"):
+            if e.arm not in (arm, "both"):
+                continue
+            with self.locks[arm]:
                 a.on_estop(e)
                 if a.arm_requested:
                     self._arm_request_at[arm] = now  # a repeated release renews the request
@@ -175,7 +197,7 @@ class ReferenceComponent(Component):
     def change(self, arm: str, changes: dict) -> dict:
         flat = restrict_changes(changes, ("reference.", "limits.", "comfort.", "watchdog.", "safety.", "mirror."),
                                 self.service)
-        with self.lock:
+        with self.locks[arm]:
             a = self.arms[arm]
             new, changed = a.cfg.with_live_changes(flat)  # only stricter: loosening needs the file and a restart
             a.apply_config(new)
@@ -188,8 +210,8 @@ class ReferenceComponent(Component):
     def on_fault(self, key: str, err: BaseException) -> None:
         """A handler raised a bug: per arm, a hold reference at the last measured pose for the newest
         cycle not answered yet (sensor_io brakes at once); then the host silences this component."""
-        with self.lock:
-            for arm, a in self.arms.items():
+        for arm, a in self.arms.items():
+            with self.locks[arm]:
                 s = a.last_sensor
                 if s is None or s.seq <= a.last_published:
                     continue

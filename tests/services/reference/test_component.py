@@ -2,11 +2,13 @@
 cycle runs synchronously in the publishing call): a bug in its handler faults it, its last word is a
 hold reference at the measured pose for the cycle it had not answered, and then it says nothing more;
 the sensor_io component latches hold on every arm when one of its handlers has a bug; a re-arm request
-that no cycle consumed in time expires."""
+that no cycle consumed in time expires; one arm's cycle stuck in its delivery does not hold up the other
+arm's."""
 
 from __future__ import annotations
 
 import argparse
+import threading
 import time
 
 import numpy as np
@@ -157,3 +159,64 @@ def test_a_rearm_request_no_cycle_consumed_expires_and_a_later_first_sample_does
     assert ch.state[ARM][:2] == ("hold", "no_input")  # not arm_expired: the arm is armed, only idle
     _cycle(io, est, 6, q)
     assert io.refs[6].mode == "admittance" and ch.state[ARM][:2] == ("ok", "armed")
+
+
+class TwoArmIO(Component):
+    """sensor_io of both arms; the left arm's reference handler blocks until ``release`` is set (a slow
+    consumer inside the left arm's reference cycle) and says so on ``entered``."""
+
+    service = "sensor_io"
+
+    def __init__(self, host: ComponentHost, dep, arms, args):
+        super().__init__(host, dep, arms, args)
+        self.refs: dict[str, dict[int, JointReference]] = {"right": {}, "left": {}}
+        self.entered, self.release = threading.Event(), threading.Event()
+        self.out = {a: host.writes(keys.sensors(a), SensorSample) for a in ("right", "left")}
+        host.reads(keys.reference("right"), JointReference, lambda r: self.refs["right"].__setitem__(r.seq, r),
+                   arm="right")
+        host.reads(keys.reference("left"), JointReference, self._on_left, arm="left")
+
+    def _on_left(self, r: JointReference) -> None:
+        self.entered.set()
+        self.release.wait(30.0)  # bounded: a broken test fails, it does not hang
+        self.refs["left"][r.seq] = r
+
+
+class TwoArmEstimator(Component):
+    service = "estimator"
+
+    def __init__(self, host: ComponentHost, dep, arms, args):
+        super().__init__(host, dep, arms, args)
+        self.out = {a: host.writes(keys.torque(a), TorqueEstimate) for a in ("right", "left")}
+
+
+def test_one_arms_stuck_cycle_does_not_hold_up_the_other_arm(host, dep):
+    """Each arm's reference runs under its own lock: while the left arm's cycle is inside its reference
+    delivery (blocked there), the right arm's sample and torque produce the right arm's reference at once.
+    Under one lock for both arms the right arm's cycle waited for the left's (stop 22: up to 4.2 ms)."""
+    ns = argparse.Namespace()
+    arms = ["right", "left"]
+    io = host.add(TwoArmIO, dep, arms, ns)
+    est = host.add(TwoArmEstimator, dep, arms, ns)
+    host.add(ReferenceComponent, dep, arms, ns)
+    host.ready(exclusive_wait_s=0.0)
+    q = {a: start_posture(a) for a in arms}
+
+    def cycle(arm: str, k: int) -> None:
+        s = SensorSample(arm=arm, seq=k, t_ns=k * 10_000_000, q=q[arm].copy())
+        io.out[arm].put(s)
+        est.out[arm].put(TorqueEstimate(arm=arm, seq=k, t_ns=s.t_ns))
+
+    left = threading.Thread(target=cycle, args=("left", 0), daemon=True)
+    left.start()
+    assert io.entered.wait(30.0), "the left arm's reference never reached its handler"
+    right = threading.Thread(target=cycle, args=("right", 0), daemon=True)
+    right.start()
+    right.join(10.0)
+    done_while_left_stuck = not right.is_alive() and 0 in io.refs["right"]
+    io.release.set()
+    left.join(30.0)
+    right.join(30.0)
+    assert done_while_left_stuck, "the right arm's cycle waited for the left arm's"
+    assert io.refs["right"][0].mode == "hold" and io.refs["left"][0].mode == "hold"  # not armed: hold
+
