@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import time
@@ -66,14 +65,14 @@ def measure_floor(rate_hz: float, seconds: float, spin_s: float = 0.0) -> dict:
 
 def run_floor(rate_hz: float, seconds: float, config: str | None = None) -> dict:
     """:func:`measure_floor` in a fresh process with the service real-time options (what a bench calls
-    before it starts its stack). ``{"skipped": True}`` for ``seconds`` <= 0."""
+    before it starts its stack; the child inherits ``EXO_REALTIME``). ``{"skipped": True}`` for
+    ``seconds`` <= 0."""
     if seconds <= 0:
         return {"skipped": True}
     cmd = [sys.executable, str(Path(__file__).resolve()), "--rate", str(rate_hz), "--seconds", str(seconds), "--json"]
     if config:
         cmd += ["--config", config]
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=seconds * 3 + 60,
-                         env=dict(os.environ))
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=seconds * 3 + 60)
     return json.loads(out.stdout)
 
 

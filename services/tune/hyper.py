@@ -515,8 +515,9 @@ def fit_hyper(cfg: ArmConfig, train: list[str], holdout: str, *, seed: int = 1, 
                                                                                               strict=True)],
     }
     pc = validation["power_change"]
+    # the output's pairs are the last back-off factor's: its broken constraints are the output's
     why = [w + (" even with the shipped gains" if factor == 0.0 and w.startswith("a safety limit") else "")
-           for w in _held_out_why(pairs, error_margin)]
+           for w in backoff[-1]["why"]]
     validation["within_constraints"] = not why
     validation["why"] = "; ".join(why)
     validation["goal_met"] = bool(not why and math.isfinite(pc["hi"]) and pc["hi"] <= -0.20) or \
