@@ -220,3 +220,62 @@ def test_one_arms_stuck_cycle_does_not_hold_up_the_other_arm(host, dep):
     assert done_while_left_stuck, "the right arm's cycle waited for the left arm's"
     assert io.refs["right"][0].mode == "hold" and io.refs["left"][0].mode == "hold"  # not armed: hold
 
+
+def test_with_a_lock_per_arm_each_arm_holds_on_its_own_faults_and_rearms_only_on_its_own_release(host, dep):
+    """Both arms served by one reference component (a lock each), armed. The right arm's sensor_io
+    restarts (a new run, seq from 0): the right arm holds at once and stays held, cycle after cycle, while
+    the left arm stays in admittance. Then one left sample far ahead in seq and time: the left arm holds.
+    A release of the right arm alone re-arms only the right arm; the left stays held until its own
+    release. A second of network outage on the left (no sample, then the wall-clock check): the left
+    shows no_input, the right arm is unaffected."""
+    ns = argparse.Namespace()
+    arms = ["right", "left"]
+    io = host.add(TwoArmIO, dep, arms, ns)
+    io.release.set()  # no arm's delivery blocks in this test
+    est = host.add(TwoArmEstimator, dep, arms, ns)
+    op = host.add(FakeOperator, dep, arms, ns)
+    ref = host.add(ReferenceComponent, dep, arms, ns)
+    host.ready(exclusive_wait_s=0.0)
+    ch = host.components["reference"]
+    q = {a: start_posture(a) for a in arms}
+    dt_ns = 10_000_000
+
+    def cycle(arm: str, seq: int, t_ns: int, run: int | None = None) -> str:
+        s = SensorSample(arm=arm, seq=seq, t_ns=t_ns, q=q[arm].copy())
+        if run is None:
+            io.out[arm].put(s)
+        else:  # another sensor_io process: its own run id on the wire
+            s.run = run
+            io.out[arm].put_bytes(s.encode())
+        est.out[arm].put(TorqueEstimate(arm=arm, seq=seq, t_ns=t_ns))
+        return io.refs[arm][seq].mode
+
+    op.estop.put(EStop(arm="both", seq=0, t_ns=0, engaged=False, source="test"))
+    for k in range(5):
+        assert cycle("right", k, k * dt_ns) == "admittance" and cycle("left", k, k * dt_ns) == "admittance"
+    # the right arm's sensor_io restarts: a new run, seq from 0, the same clock
+    io.refs["right"].clear()
+    modes_right = [cycle("right", j, (5 + j) * dt_ns, run=0x5EED) for j in range(20)]
+    modes_left = [cycle("left", k, k * dt_ns) for k in range(5, 25)]
+    assert modes_right == ["hold"] * 20 and ch.state["right"][1] == "sensor_io_restart"
+    assert modes_left == ["admittance"] * 20 and ch.state["left"][:2] == ("ok", "armed")
+    # one valid left sample far ahead in seq and time: refused, and the left arm holds
+    io.out["left"].put(SensorSample(arm="left", seq=10**9, t_ns=10**18, q=q["left"].copy()))
+    assert [cycle("left", k, k * dt_ns) for k in range(25, 30)] == ["hold"] * 5
+    assert ch.state["left"][:2] == ("hold", "sensors_sequence") and "ahead" in ch.state["left"][2]
+    assert [cycle("right", j, (5 + j) * dt_ns, run=0x5EED) for j in range(20, 25)] == ["hold"] * 5
+    # a release of the right arm alone: only the right arm moves again
+    op.estop.put(EStop(arm="right", seq=1, t_ns=0, engaged=False, source="test"))
+    assert [cycle("right", j, (5 + j) * dt_ns, run=0x5EED) for j in range(25, 30)] == ["admittance"] * 5
+    assert [cycle("left", k, k * dt_ns) for k in range(30, 35)] == ["hold"] * 5
+    op.estop.put(EStop(arm="left", seq=2, t_ns=0, engaged=False, source="test"))
+    assert [cycle("left", k, k * dt_ns) for k in range(35, 40)] == ["admittance"] * 5
+    # the left arm's samples stop for more than a second (network down): the wall-clock check shows it
+    # (the right arm keeps running: its last input is renewed by the cycle just before the check)
+    cycle("right", 30, 35 * dt_ns, run=0x5EED)
+    ref._last_input["left"] -= 1.5
+    ref.check_inputs(time.monotonic())
+    assert ch.state["left"][:2] == ("hold", "no_input")
+    assert ch.state["right"][:2] == ("ok", "armed")
+    assert cycle("right", 31, 36 * dt_ns, run=0x5EED) == "admittance"
+
