@@ -123,6 +123,29 @@ def test_lock_is_the_closure_the_tests_ran_with():
         "deploy/requirements.lock is out of date: .venv/bin/python deploy/make_lock.py")
 
 
+def test_dev_constraints_are_the_test_tools_the_tests_ran_with():
+    make_lock = load("make_lock")
+    assert make_lock.check_dev((DEPLOY / "dev-constraints.txt").read_text()) == [], (
+        "deploy/dev-constraints.txt is out of date: .venv/bin/python deploy/make_lock.py")
+
+
+def test_the_venv_was_installed_at_the_locked_versions():
+    """scripts/setup.sh installs with the lock and the dev pins as constraints (no hashes, which
+    would switch pip to --require-hashes), so a fresh venv (CI's) is the locked one whatever the
+    index has published since."""
+    written = Path(sys.prefix) / "constraints.txt"
+    if not (Path(sys.prefix) / ".installed").exists():
+        pytest.skip("this interpreter's environment was not made by scripts/setup.sh")
+    lines = written.read_text().splitlines()
+    assert not [ln for ln in lines if "--hash" in ln or ln.endswith("\\")]
+    build, run = load("make_lock").parse(LOCK.read_text())
+    dev = load("make_lock").dev_closure()
+    pins = dict(ln.split("==", 1) for ln in lines)
+    assert pins == {**build, **run, **{n: v for n, v in dev.items()}}
+    for name, version in {**run, **dev}.items():
+        assert md.version(name) == version, name
+
+
 # --------------------------------------------------------------------------- build context
 def _pattern_regex(pattern: str) -> re.Pattern:
     """A .dockerignore pattern (Go filepath.Match plus ``**``) as a regex over slash paths."""
