@@ -428,35 +428,62 @@ class Host:
         for ch in self.components.values():
             ch.publish_status()
 
+    #: the start check asks until the session's links have not changed for this long (s) ...
+    LINK_SETTLE_S = 0.5
+    #: ... and gives up waiting for them to settle after this long (s): then it decides on what it saw
+    LINK_SETTLE_MAX_S = 5.0
+
+    def _links(self) -> frozenset[str]:
+        """The Zenoh ids of the routers and peers this session is linked to now."""
+        info = self.session.info
+        return frozenset(str(z) for z in [*info.routers_zid(), *info.peers_zid()])
+
+    def _alive_now(self) -> set[str]:
+        replies = self.session.liveliness().get(keys.ALL_ALIVE, timeout=2.0)  # ends at the last reply
+        return {str(r.ok.key_expr) for r in replies if r.ok is not None}
+
     def _refuse_if_served(self, wait_s: float) -> None:
         want = {keys.alive(a, ch.service) for ch in self.components.values() for a in ch.arms}
         if not want or self._tokens:
             return
-        deadline = time.monotonic() + wait_s
-        while True:
+        # A peer learns the other peers' tokens when they push them after a link comes up, and links to
+        # the peers one by one after gossip: a query answered before that misses them (half the queries
+        # in a session's first milliseconds, zenoh 1.10 peer mode; under CI load three queries 50 ms
+        # apart once missed a running reference, stop 22). So the check asks until the set of links has
+        # been the same for LINK_SETTLE_S, and counts a token seen in any answer (a client's answers
+        # come from its router, complete at once).
+        try:
             seen: set[str] = set()
-            try:
-                # a single query right after the session opened can come back empty while its links settle
-                # (seen with peers on loopback): three queries, their union
-                for k in range(3):
-                    replies = self.session.liveliness().get(keys.ALL_ALIVE, timeout=2.0)  # ends at the last reply
-                    seen |= {str(r.ok.key_expr) for r in replies if r.ok is not None}
-                    if want & seen:
-                        break
-                    if k < 2:
-                        time.sleep(0.05)
-            except Exception as e:  # no route to ask (an ACL without liveliness queries): do not block
-                log.debug("liveliness query failed: %s", e)
-                return
-            taken = sorted(want & seen)
-            if not taken:
-                return
-            if time.monotonic() >= deadline:
-                for ch in self.components.values():
-                    ch.counters["refused_start"] += 1
-                raise ExoError(f"another instance already serves {', '.join(taken)} (liveliness): refusing to start "
-                               "a second writer for that arm")
-            time.sleep(0.2)
+            links, changed = self._links(), time.monotonic()
+            give_up = changed + self.LINK_SETTLE_MAX_S
+            while True:
+                seen |= self._alive_now()
+                now_links = self._links()
+                if now_links != links:
+                    links, changed = now_links, time.monotonic()
+                now = time.monotonic()
+                if want & seen or now >= give_up or (links and now - changed >= self.LINK_SETTLE_S):
+                    break
+                time.sleep(0.05)  # the interval between two questions, not a synchronisation
+            if not links:
+                log.warning("no Zenoh link after %.1f s: could not check that no other instance serves %s",
+                            self.LINK_SETTLE_MAX_S, ", ".join(sorted(want)))
+            deadline = time.monotonic() + wait_s
+            while True:
+                taken = sorted(want & seen)
+                if not taken:
+                    return
+                if time.monotonic() >= deadline:
+                    break
+                time.sleep(0.2)  # a predecessor's token is withdrawn when the router notices it died
+                seen = self._alive_now()
+        except Exception as e:  # no route to ask (an ACL without liveliness queries): do not block
+            log.debug("liveliness query failed: %s", e)
+            return
+        for ch in self.components.values():
+            ch.counters["refused_start"] += 1
+        raise ExoError(f"another instance already serves {', '.join(taken)} (liveliness): refusing to start "
+                       "a second writer for that arm")
 
     def start(self) -> None:
         for ch in self.components.values():

@@ -362,3 +362,29 @@ def test_a_second_instance_of_a_service_for_an_arm_refuses_to_start(host_of, ses
         assert second.components["estimator"].counters["refused_start"] == 1
     finally:
         second.close()
+
+
+def test_a_second_instance_started_on_a_fresh_session_refuses_too(host_of, session_factory):
+    """The start check runs on a session opened just before it (as a service's is). A peer learns the
+    other peers' tokens only when they push them after the link comes up: a liveliness query in the
+    first milliseconds of a session came back empty about half the time (zenoh 1.10, peer mode), and
+    under CI load three queries 50 ms apart all missed, so a second reference for an arm started (stop
+    22's CI). The check now keeps asking until the session's links have been the same for
+    ``Host.LINK_SETTLE_S``. (This test passes on the old check on an idle machine too: it keeps the
+    behaviour, the race itself needs the load.)"""
+    host_of(Producer)
+    probe = session_factory()
+    for _ in range(200):  # the first instance's token is routed (retry until seen, bounded)
+        if any(r.ok is not None for r in probe.liveliness().get(keys.alive(ARM, "estimator"), timeout=1.0)):
+            break
+        time.sleep(0.05)
+    else:
+        raise AssertionError("the first instance never became visible")
+    for _ in range(12):
+        h = Host(session_factory())  # a fresh session each time, checked at once
+        try:
+            h.add(Producer, None, [ARM], argparse.Namespace())
+            with pytest.raises(ExoError, match=r"already serves exo/alive/right/estimator"):
+                h.ready(exclusive_wait_s=0.0)
+        finally:
+            h.close()
