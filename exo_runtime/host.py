@@ -432,6 +432,8 @@ class Host:
     LINK_SETTLE_S = 0.5
     #: ... and gives up waiting for them to settle after this long (s): then it decides on what it saw
     LINK_SETTLE_MAX_S = 5.0
+    #: a token seen at the start counts as gone once no answer has had it for this long (s)
+    GONE_S = 1.0
 
     def _links(self) -> frozenset[str]:
         """The Zenoh ids of the routers and peers this session is linked to now."""
@@ -468,15 +470,22 @@ class Host:
             if not links:
                 log.warning("no Zenoh link after %.1f s: could not check that no other instance serves %s",
                             self.LINK_SETTLE_MAX_S, ", ".join(sorted(want)))
-            deadline = time.monotonic() + wait_s
+            # A killed predecessor's token is withdrawn when the router notices it died. Under load an
+            # answer can come back empty although the token is there (three in a row, 0.3 s, on a
+            # session seconds old, with two busy loops on the 2-core machine), so the token counts as
+            # gone only when every answer for GONE_S has been without it.
+            deadline, last_seen = time.monotonic() + wait_s, time.monotonic()
             while True:
                 taken = sorted(want & seen)
                 if not taken:
                     return
                 if time.monotonic() >= deadline:
                     break
-                time.sleep(0.2)  # a predecessor's token is withdrawn when the router notices it died
-                seen = self._alive_now()
+                time.sleep(0.1)  # the interval between two questions, not a synchronisation
+                if want & self._alive_now():
+                    last_seen = time.monotonic()
+                elif time.monotonic() - last_seen >= self.GONE_S:
+                    seen = set()
         except Exception as e:  # no route to ask (an ACL without liveliness queries): do not block
             log.debug("liveliness query failed: %s", e)
             return

@@ -282,9 +282,13 @@ def test_liveliness_only_once_every_component_is_wired(session_factory):
         h.ready()
         want = {keys.alive(ARM, "estimator"), keys.alive(ARM, "reference")}
         deadline = time.monotonic() + 30.0  # bounded: the remote session's route may take a while under load
-        while alive() != want and time.monotonic() < deadline:
+        # the answer that ended the wait is the one asserted: under load one answer in a few comes back
+        # empty although the tokens are there, so asking once more could see that instead
+        seen = alive()
+        while seen != want and time.monotonic() < deadline:
             time.sleep(0.05)  # a polling interval between queries, not a synchronisation
-        assert alive() == want
+            seen = alive()
+        assert seen == want
     finally:
         h.close()
 
