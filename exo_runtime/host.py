@@ -69,6 +69,7 @@ from typing import Any, ClassVar
 import msgpack
 import zenoh
 
+from exo_runtime.discovery import alive_services
 from exo_runtime.session import add_zenoh_args, connect_with_retry
 from exo_ul8 import ARMS, keys
 from exo_ul8.errors import ConfigError, DecodeError, ExoError
@@ -434,64 +435,65 @@ class Host:
     LINK_SETTLE_MAX_S = 5.0
     #: a token seen at the start counts as gone once no answer has had it for this long (s)
     GONE_S = 1.0
+    #: how long one liveliness query may take (s): it ends at the last reply
+    ALIVE_QUERY_S = 2.0
 
     def _links(self) -> frozenset[str]:
         """The Zenoh ids of the routers and peers this session is linked to now."""
         info = self.session.info
         return frozenset(str(z) for z in [*info.routers_zid(), *info.peers_zid()])
 
-    def _alive_now(self) -> set[str]:
-        replies = self.session.liveliness().get(keys.ALL_ALIVE, timeout=2.0)  # ends at the last reply
-        return {str(r.ok.key_expr) for r in replies if r.ok is not None}
+    def _alive_once_settled(self, want: set[tuple[str, str]]) -> set[tuple[str, str]]:
+        """(arm, service) of every token any answer had, asked every 50 ms until one of ``want`` is
+        seen or the session's links have been the same for LINK_SETTLE_S (at most LINK_SETTLE_MAX_S).
+
+        A peer learns the other peers' tokens when they push them after a link comes up, and links to
+        the peers one by one after gossip: a query answered before that misses them (half the queries
+        in a session's first milliseconds, zenoh 1.10 peer mode; under CI load three queries 50 ms
+        apart once missed a running reference, stop 22). A client's answers come from its router."""
+        seen: set[tuple[str, str]] = set()
+        links, changed = self._links(), time.monotonic()
+        give_up = changed + self.LINK_SETTLE_MAX_S
+        while True:
+            seen |= alive_services(self.session, self.ALIVE_QUERY_S)
+            if self._links() != links:
+                links, changed = self._links(), time.monotonic()
+            now = time.monotonic()
+            if want & seen or now >= give_up or (links and now - changed >= self.LINK_SETTLE_S):
+                break
+            time.sleep(0.05)  # the interval between two questions, not a synchronisation
+        if not links:
+            log.warning("no Zenoh link after %.1f s: could not check that no other instance serves this "
+                        "process's arms", self.LINK_SETTLE_MAX_S)
+        return seen
 
     def _refuse_if_served(self, wait_s: float) -> None:
-        want = {keys.alive(a, ch.service) for ch in self.components.values() for a in ch.arms}
+        want = {(a, ch.service) for ch in self.components.values() for a in ch.arms}
         if not want or self._tokens:
             return
-        # A peer learns the other peers' tokens when they push them after a link comes up, and links to
-        # the peers one by one after gossip: a query answered before that misses them (half the queries
-        # in a session's first milliseconds, zenoh 1.10 peer mode; under CI load three queries 50 ms
-        # apart once missed a running reference, stop 22). So the check asks until the set of links has
-        # been the same for LINK_SETTLE_S, and counts a token seen in any answer (a client's answers
-        # come from its router, complete at once).
         try:
-            seen: set[str] = set()
-            links, changed = self._links(), time.monotonic()
-            give_up = changed + self.LINK_SETTLE_MAX_S
-            while True:
-                seen |= self._alive_now()
-                now_links = self._links()
-                if now_links != links:
-                    links, changed = now_links, time.monotonic()
-                now = time.monotonic()
-                if want & seen or now >= give_up or (links and now - changed >= self.LINK_SETTLE_S):
-                    break
-                time.sleep(0.05)  # the interval between two questions, not a synchronisation
-            if not links:
-                log.warning("no Zenoh link after %.1f s: could not check that no other instance serves %s",
-                            self.LINK_SETTLE_MAX_S, ", ".join(sorted(want)))
+            taken = want & self._alive_once_settled(want)
             # A killed predecessor's token is withdrawn when the router notices it died. Under load an
             # answer can come back empty although the token is there (three in a row, 0.3 s, on a
             # session seconds old, with two busy loops on the 2-core machine), so the token counts as
-            # gone only when every answer for GONE_S has been without it.
-            deadline, last_seen = time.monotonic() + wait_s, time.monotonic()
-            while True:
-                taken = sorted(want & seen)
-                if not taken:
-                    return
-                if time.monotonic() >= deadline:
-                    break
+            # gone only when no answer has had it for GONE_S.
+            last_seen = time.monotonic()
+            deadline = last_seen + wait_s
+            while taken and time.monotonic() < deadline:
                 time.sleep(0.1)  # the interval between two questions, not a synchronisation
-                if want & self._alive_now():
+                if want & alive_services(self.session, self.ALIVE_QUERY_S):
                     last_seen = time.monotonic()
                 elif time.monotonic() - last_seen >= self.GONE_S:
-                    seen = set()
+                    return
         except Exception as e:  # no route to ask (an ACL without liveliness queries): do not block
             log.debug("liveliness query failed: %s", e)
             return
+        if not taken:
+            return
         for ch in self.components.values():
             ch.counters["refused_start"] += 1
-        raise ExoError(f"another instance already serves {', '.join(taken)} (liveliness): refusing to start "
+        names = ", ".join(keys.alive(a, svc) for a, svc in sorted(taken))
+        raise ExoError(f"another instance already serves {names} (liveliness): refusing to start "
                        "a second writer for that arm")
 
     def start(self) -> None:

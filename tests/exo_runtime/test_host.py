@@ -392,3 +392,24 @@ def test_a_second_instance_started_on_a_fresh_session_refuses_too(host_of, sessi
                 h.ready(exclusive_wait_s=0.0)
         finally:
             h.close()
+
+
+def test_without_any_link_the_start_check_says_so_and_starts(caplog):
+    """The network is down when a service starts (no router, no peer): the check cannot ask anyone, so
+    it waits LINK_SETTLE_MAX_S for a link, logs that it could not check, and starts (its component
+    comes up in hold, and sensor_io's guard refuses a second writer's stream on its own)."""
+    from exo_runtime.launcher import free_port
+    from exo_runtime.session import zenoh_config
+
+    s = zenoh.open(zenoh_config("peer", [f"tcp/127.0.0.1:{free_port()}"]))  # nothing listens there
+    h = Host(s)
+    try:
+        h.LINK_SETTLE_MAX_S = 0.3  # the instance's own bound, short for the test
+        h.add(Producer, None, [ARM], argparse.Namespace())
+        with caplog.at_level(logging.WARNING, logger="exo_runtime.host"):
+            h.ready(exclusive_wait_s=0.0)
+        assert "could not check that no other instance serves" in caplog.text
+        assert h.components["estimator"].counters["refused_start"] == 0
+    finally:
+        h.close()
+        s.close()
